@@ -1,0 +1,211 @@
+"""The padded superset model of a task and the writer that puts designs into its worlds [16].
+
+`SupersetModel(task, num_worlds)` compiles the task's full slot tree once with `mujoco`, puts it
+on the Warp device with per-world rows for every field a design changes (`DESIGN_FIELDS`) and
+every field `set_const` derives from them (`DERIVED_FIELDS`), and installs the per-world contact
+filter of absent slots. `write(state, worlds)` turns designs into those rows in place: the
+analytic geometry of `gecode_warp.geometry` goes into a small staging model of `staging_size`
+worlds, `mujoco_warp.set_const` runs there, and the rows are scattered into the main model, so the
+cost follows the number of designs written, not `num_worlds`, and no array is ever replaced.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import torch
+import warp as wp
+
+from .design import DesignSpace, DesignState, LimbAttributes
+from .geometry import BodyGeometry, body_geometry
+from .kernels.contact_filter import install_contact_filter
+from .scenes.mjcf import SceneDesign, scene_mjcf
+from .tasks import TaskSpec
+
+DESIGN_FIELDS = ("body_pos", "body_ipos", "body_iquat", "body_mass", "body_inertia", "geom_size", "geom_pos",
+                 "geom_quat", "actuator_gear")
+"""Model fields a design changes (batched per world). Joint axes, ranges, armature and qpos0 are
+fixed per slot, so they stay shared."""
+DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0", "geom_rbound",
+                  "geom_aabb")
+"""Model fields `mujoco_warp.set_const` derives from the design fields (batched per world)."""
+SHARED_FIELDS = ("geom_type", "geom_contype", "geom_conaffinity", "geom_condim", "jnt_type", "jnt_limited",
+                 "jnt_axis", "jnt_range", "jnt_qposadr", "jnt_dofadr", "body_parentid", "body_jntadr",
+                 "body_geomadr", "dof_armature", "dof_damping", "qpos0", "actuator_trnid", "actuator_ctrlrange")
+"""Fields that must be identical in every design's compiled slot model (checked by the tests)."""
+
+
+def to_scene_design(space: DesignSpace, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry,
+                    world: int) -> SceneDesign:
+  """Host copy of one world's design (a test/export path, not a hot path)."""
+  return SceneDesign(active=active[world].cpu().numpy(), body_pos=geom.body_pos[world].cpu().numpy(),
+                     fromto=geom.fromto[world].cpu().numpy(), radius=attrs.radius[world].cpu().numpy(),
+                     gear=attrs.gear[world].cpu().numpy())
+
+
+def full_tree_design(space: DesignSpace) -> tuple[torch.Tensor, LimbAttributes]:
+  """One design with every slot active, each carrying its depth-1 ancestor's initial limb."""
+  state = space.initial(1)
+  state.slot_active[:] = True
+  return state.slot_active, space.decode(state)
+
+
+def compile_slot_model(space: DesignSpace, active: torch.Tensor | None = None,
+                       attrs: LimbAttributes | None = None) -> mujoco.MjModel:
+  """Host-compiled slot model of one design (default: the full tree), absent slots massless."""
+  if active is None:
+    active, attrs = full_tree_design(space)
+  geom = body_geometry(space, active, attrs)
+  xml = scene_mjcf(space.spec, space.tree, to_scene_design(space, active, attrs, geom, 0), mode="slot")
+  mjm = mujoco.MjModel.from_xml_string(xml)
+  absent = ~active[0].cpu().numpy()
+  ids = np.array([mjm.body(n).id for n in space.tree.names])
+  mjm.body_mass[ids[absent]] = 0.0
+  mjm.body_inertia[ids[absent]] = 0.0
+  return mjm
+
+
+class SupersetModel:
+  """One mujoco_warp Model/Data of N worlds over a task's full slot tree.
+
+  Args:
+    space: the task's design space (its device is the torch device of every view).
+    num_worlds: N.
+    staging_size: K, worlds per `set_const` batch in `write`.
+    nconmax, njmax: per-world contact and constraint capacity (defaults from the slot count).
+
+  Attributes:
+    mjm: the host MjModel of the full tree; model, data: the device Model/Data (N worlds).
+    body_of_slot, geom_of_slot, dof_of_slot, qpos_of_slot, actuator_of_slot: [S] int64 index maps
+      into the model (root entries of dof/qpos/actuator are -1).
+    geom_active: [N, ngeom] int32 torch view of the contact filter mask.
+  """
+
+  def __init__(self, space: DesignSpace, num_worlds: int, *, staging_size: int = 64,
+               nconmax: int | None = None, njmax: int | None = None):
+    if num_worlds < 1:
+      raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+    if staging_size < 1:
+      raise ValueError(f"staging_size must be >= 1, got {staging_size}")
+    self.space = space
+    self.spec: TaskSpec = space.spec
+    self.num_worlds = num_worlds
+    self.staging_size = min(staging_size, num_worlds)
+    self.wp_device = "cpu" if space.device.type == "cpu" else f"cuda:{space.device.index or 0}"
+    self.mjm = compile_slot_model(space)
+    mjm, tree = self.mjm, space.tree
+    self.body_of_slot = torch.tensor([mjm.body(n).id for n in tree.names], device=space.device)
+    self.geom_of_slot = torch.tensor([mjm.geom(f"{n}_geom").id for n in tree.names], device=space.device)
+    hinge = [-1] + [mjm.joint(f"{n}_joint").id for n in tree.names[1:]]
+    self.dof_of_slot = torch.tensor([-1 if j < 0 else int(mjm.jnt_dofadr[j]) for j in hinge], device=space.device)
+    self.qpos_of_slot = torch.tensor([-1 if j < 0 else int(mjm.jnt_qposadr[j]) for j in hinge], device=space.device)
+    self.actuator_of_slot = torch.tensor([-1] + [mjm.actuator(f"{n}_joint").id for n in tree.names[1:]],
+                                         device=space.device)
+    nconmax = nconmax or 4 * tree.num_slots + 16
+    njmax = njmax or 4 * nconmax + mjm.nv
+    batch = dict.fromkeys(DESIGN_FIELDS + DERIVED_FIELDS, num_worlds)
+    with wp.ScopedDevice(self.wp_device):
+      self.model = mjw.put_model(mjm, batch_sizes=batch)
+      self.data = mjw.make_data(mjm, nworld=num_worlds, nconmax=nconmax, njmax=njmax)
+      k = self.staging_size
+      self._stage_model = mjw.put_model(mjm, batch_sizes=dict.fromkeys(DESIGN_FIELDS + DERIVED_FIELDS, k))
+      self._stage_data = mjw.make_data(mjm, nworld=k, nconmax=1, njmax=1)
+      active = np.ones((num_worlds, mjm.ngeom), dtype=np.int32)
+      self._geom_active_wp = wp.array(active, dtype=int)
+    install_contact_filter(self.model, self._geom_active_wp)
+    self.geom_active = wp.to_torch(self._geom_active_wp)
+    self._main = {f: wp.to_torch(getattr(self.model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
+    self._stage = {f: wp.to_torch(getattr(self._stage_model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
+    self._actuated = self.actuator_of_slot >= 0
+
+  def view(self, field: str) -> torch.Tensor:
+    """Zero-copy torch view of a batched model field (e.g. 'body_mass' -> [N, nbody])."""
+    return self._main[field]
+
+  def write(self, state: DesignState, worlds: torch.Tensor, *, check: bool = True) -> None:
+    """Write the designs of `worlds` into the model, in place, and recompute their constants.
+
+    Args:
+      state: designs of all N worlds.
+      worlds: [K'] int64 indices of the worlds to write (any count; no duplicates).
+      check: validate the designs and attributes first (a host sync; the env passes False).
+    """
+    if worlds.dim() != 1 or worlds.dtype != torch.int64:
+      raise ValueError(f"worlds must be a 1-D int64 tensor, got shape {list(worlds.shape)} dtype {worlds.dtype}")
+    sub = state.select(worlds)
+    attrs = self.space.decode(sub)
+    if check:
+      self.space.check_valid(sub)
+    self.write_attributes(sub.slot_active, attrs, worlds, check=check)
+
+  def write_attributes(self, active: torch.Tensor, attrs: LimbAttributes, worlds: torch.Tensor, *,
+                       check: bool = True) -> None:
+    """Write designs given as active slots [K', S] and physical attributes into rows `worlds` [K']."""
+    if check:
+      self._check_attributes(active, attrs, worlds)
+    geom = body_geometry(self.space, active, attrs)
+    rows = self._design_rows(active, attrs, geom)
+    k = self.staging_size
+    for start in range(0, worlds.shape[0], k):
+      idx = worlds[start:start + k]
+      n = idx.shape[0]
+      for f, value in rows.items():
+        self._stage[f][:n] = value[start:start + n]
+      with wp.ScopedDevice(self.wp_device):
+        mjw.set_const(self._stage_model, self._stage_data)
+      for f in DESIGN_FIELDS + DERIVED_FIELDS:
+        self._main[f][idx] = self._stage[f][:n]
+    geom_ids = self.geom_of_slot
+    mask = self.geom_active[worlds]
+    mask[:, geom_ids] = active.to(torch.int32)
+    self.geom_active[worlds] = mask
+
+  def _design_rows(self, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry) -> dict[str, torch.Tensor]:
+    """Values of every design field for the K' designs, in model layout (float32)."""
+    k = active.shape[0]
+    rows = {f: self._main[f][:1].expand((k,) + self._main[f].shape[1:]).clone() for f in DESIGN_FIELDS}
+    b, g = self.body_of_slot, self.geom_of_slot
+    rows["body_pos"][:, b] = geom.body_pos.float()
+    rows["body_ipos"][:, b] = geom.ipos.float()
+    rows["body_iquat"][:, b] = geom.iquat.float()
+    rows["body_mass"][:, b] = geom.mass.float()
+    rows["body_inertia"][:, b] = geom.inertia.float()
+    rows["geom_size"][:, g] = geom.geom_size.float()
+    rows["geom_pos"][:, g] = geom.geom_pos.float()
+    rows["geom_quat"][:, g] = geom.geom_quat.float()
+    gear = torch.where(active, attrs.gear, 0.0)[:, self._actuated].float()
+    rows["actuator_gear"][:, self.actuator_of_slot[self._actuated], 0] = gear
+    return rows
+
+  def _check_attributes(self, active: torch.Tensor, attrs: LimbAttributes, worlds: torch.Tensor) -> None:
+    s = self.space.num_slots
+    if active.dim() != 2 or active.shape[1] != s or active.dtype != torch.bool:
+      raise ValueError(f"active must be a [K, {s}] bool tensor, got {list(active.shape)} {active.dtype}")
+    if active.shape[0] != worlds.shape[0]:
+      raise ValueError(f"{active.shape[0]} designs for {worlds.shape[0]} worlds")
+    for t, name in ((active, "active"), (worlds, "worlds"), (attrs.offset, "offset")):
+      if t.device != self.space.device:
+        raise ValueError(f"{name} is on {t.device}, the model's designs live on {self.space.device}")
+    if worlds.numel() and (worlds.min() < 0 or worlds.max() >= self.num_worlds):
+      raise ValueError(f"world indices must be in [0, {self.num_worlds}), got {worlds.min()}..{worlds.max()}")
+    if worlds.unique().numel() != worlds.numel():
+      raise ValueError("world indices must not repeat")
+    bounds = self.spec.bounds
+    a0, a1 = self.spec.plane_axes
+    limbs = active.clone()
+    limbs[:, 0] = False
+    checks = [("gear", attrs.gear, bounds.gear, limbs), ("radius", attrs.radius, bounds.radius, limbs),
+              ("ext_start", attrs.ext_start, bounds.ext_start, limbs),
+              ("offset", attrs.offset[..., a0], bounds.offset, limbs), ("offset", attrs.offset[..., a1], bounds.offset, limbs)]
+    if self.spec.family != "3d":
+      root = torch.zeros_like(active)
+      root[:, 0] = True
+      checks += [("root radius", attrs.radius, bounds.radius, root), ("root ext_start", attrs.ext_start, bounds.ext_start, root),
+                 ("root offset", attrs.offset[..., a0], bounds.offset, root), ("root offset", attrs.offset[..., a1], bounds.offset, root)]
+    for name, value, (lo, hi), where in checks:
+      bad = where & (~torch.isfinite(value) | (value < lo) | (value > hi))
+      if bad.any():
+        w, s = (int(i) for i in torch.nonzero(bad)[0])
+        raise ValueError(f"{name} {float(value[w, s]):.6g} of design {w}, slot {s} ({self.space.tree.names[s]}) "
+                         f"is outside [{lo}, {hi}]")

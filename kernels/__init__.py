@@ -1,0 +1,1 @@
+"""Warp kernels of gecode_warp, installed as `gecode_warp.kernels`."""

@@ -1,0 +1,1 @@
+"""MJCF and terrain builders, installed as `gecode_warp.scenes`."""
