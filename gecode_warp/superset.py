@@ -34,6 +34,9 @@ SHARED_FIELDS = ("geom_type", "geom_contype", "geom_conaffinity", "geom_condim",
                  "jnt_axis", "jnt_range", "jnt_qposadr", "jnt_dofadr", "body_parentid", "body_jntadr",
                  "body_geomadr", "dof_armature", "dof_damping", "qpos0", "actuator_trnid", "actuator_ctrlrange")
 """Fields that must be identical in every design's compiled slot model (checked by the tests)."""
+HOST_ONLY_FIELDS = ("dof_length", "dof_M0", "body_sameframe", "geom_sameframe", "bvh_aabb")
+"""Compiled fields that differ between designs but that mujoco_warp does not read (sleeping,
+host BVH and frame shortcuts); the superset keeps the full tree's values, which are valid for all."""
 
 
 def to_scene_design(space: DesignSpace, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry,
@@ -63,6 +66,7 @@ def compile_slot_model(space: DesignSpace, active: torch.Tensor | None = None,
   ids = np.array([mjm.body(n).id for n in space.tree.names])
   mjm.body_mass[ids[absent]] = 0.0
   mjm.body_inertia[ids[absent]] = 0.0
+  mujoco.mj_setConst(mjm, mujoco.MjData(mjm))
   return mjm
 
 
@@ -118,6 +122,13 @@ class SupersetModel:
     self._main = {f: wp.to_torch(getattr(self.model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
     self._stage = {f: wp.to_torch(getattr(self._stage_model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
     self._actuated = self.actuator_of_slot >= 0
+    # bodies outside the design tree (Pusher's cube) keep the compiler's constants: their rows do
+    # not depend on the design, and mujoco_warp's set_const gives a slide-only body a nonzero
+    # rotational invweight where MuJoCo gives 0
+    robot = set(self.body_of_slot.tolist()) | {0}
+    self._static_bodies = torch.tensor([b for b in range(mjm.nbody) if b not in robot], dtype=torch.int64,
+                                       device=space.device)
+    self._static_invweight = self._main["body_invweight0"][0, self._static_bodies].clone()
 
   def view(self, field: str) -> torch.Tensor:
     """Zero-copy torch view of a batched model field (e.g. 'body_mass' -> [N, nbody])."""
@@ -131,8 +142,8 @@ class SupersetModel:
       worlds: [K'] int64 indices of the worlds to write (any count; no duplicates).
       check: validate the designs and attributes first (a host sync; the env passes False).
     """
-    if worlds.dim() != 1 or worlds.dtype != torch.int64:
-      raise ValueError(f"worlds must be a 1-D int64 tensor, got shape {list(worlds.shape)} dtype {worlds.dtype}")
+    if check:
+      self._check_worlds(worlds)
     sub = state.select(worlds)
     attrs = self.space.decode(sub)
     if check:
@@ -154,6 +165,7 @@ class SupersetModel:
         self._stage[f][:n] = value[start:start + n]
       with wp.ScopedDevice(self.wp_device):
         mjw.set_const(self._stage_model, self._stage_data)
+      self._stage["body_invweight0"][:n, self._static_bodies] = self._static_invweight
       for f in DESIGN_FIELDS + DERIVED_FIELDS:
         self._main[f][idx] = self._stage[f][:n]
     geom_ids = self.geom_of_slot
@@ -178,19 +190,27 @@ class SupersetModel:
     rows["actuator_gear"][:, self.actuator_of_slot[self._actuated], 0] = gear
     return rows
 
+  def _check_worlds(self, worlds: torch.Tensor) -> None:
+    if not isinstance(worlds, torch.Tensor) or worlds.dim() != 1 or worlds.dtype != torch.int64:
+      raise ValueError(f"worlds must be a 1-D int64 tensor, got {getattr(worlds, 'shape', worlds)} "
+                       f"{getattr(worlds, 'dtype', type(worlds).__name__)}")
+    if worlds.device != self.space.device:
+      raise ValueError(f"worlds is on {worlds.device}, the model lives on {self.space.device}")
+    if worlds.numel() and (worlds.min() < 0 or worlds.max() >= self.num_worlds):
+      raise ValueError(f"world indices must be in [0, {self.num_worlds}), got {int(worlds.min())}..{int(worlds.max())}")
+    if worlds.unique().numel() != worlds.numel():
+      raise ValueError("world indices must not repeat")
+
   def _check_attributes(self, active: torch.Tensor, attrs: LimbAttributes, worlds: torch.Tensor) -> None:
     s = self.space.num_slots
     if active.dim() != 2 or active.shape[1] != s or active.dtype != torch.bool:
       raise ValueError(f"active must be a [K, {s}] bool tensor, got {list(active.shape)} {active.dtype}")
     if active.shape[0] != worlds.shape[0]:
       raise ValueError(f"{active.shape[0]} designs for {worlds.shape[0]} worlds")
-    for t, name in ((active, "active"), (worlds, "worlds"), (attrs.offset, "offset")):
+    for t, name in ((active, "active"), (attrs.offset, "offset")):
       if t.device != self.space.device:
         raise ValueError(f"{name} is on {t.device}, the model's designs live on {self.space.device}")
-    if worlds.numel() and (worlds.min() < 0 or worlds.max() >= self.num_worlds):
-      raise ValueError(f"world indices must be in [0, {self.num_worlds}), got {worlds.min()}..{worlds.max()}")
-    if worlds.unique().numel() != worlds.numel():
-      raise ValueError("world indices must not repeat")
+    self._check_worlds(worlds)
     bounds = self.spec.bounds
     a0, a1 = self.spec.plane_axes
     limbs = active.clone()

@@ -88,7 +88,7 @@ def scene_mjcf(spec, tree, design: SceneDesign, *, mode: str = "native", model_n
       lines.append(f'{inner}<joint name="{name}_joint" type="hinge" pos="0 0 0" axis="{_f(*axis)}" '
                    f'range="{_f(-rng, rng)}" limited="true" armature="{_f(spec.joint_armature)}" '
                    f'damping="{_f(spec.joint_damping)}"/>')
-      motors.append(f'<motor name="{name}_joint" joint="{name}_joint" gear="{_f(design.gear[slot])}" '
+      motors.append(f'<motor name="{name}_joint" joint="{name}_joint" gear="{_f(design.gear[slot] if active else 0.0)}" '
                     f'ctrllimited="true" ctrlrange="-1 1"/>')
     friction = spec.initial[0].friction if slot == 0 else spec.initial[int(tree.initial_slots[1])].friction
     geom = f'name="{name}_geom" friction="{_f(friction)} {rest}" {robot_contact}'

@@ -1,0 +1,183 @@
+"""The padded superset model: structure, writer and set_const against MuJoCo's compiler, and
+physics of superset worlds against each design's native model."""
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from gecode_warp import TASK_NAMES, DesignSpace
+from gecode_warp.export import export_mjcf
+from gecode_warp.superset import (DERIVED_FIELDS, DESIGN_FIELDS, HOST_ONLY_FIELDS, SHARED_FIELDS, SupersetModel,
+                                  compile_slot_model)
+
+N_DESIGNS = 3
+
+
+def designs(name, n=N_DESIGNS, seed=0):
+  space = DesignSpace(name)
+  return space, space.random(n, torch.Generator().manual_seed(seed))
+
+
+def one(space, state, w):
+  sub = state.select(torch.tensor([w]))
+  return sub.slot_active, space.decode(sub)
+
+
+def quat_mat(q):
+  m = np.zeros(9)
+  mujoco.mju_quat2Mat(m, np.asarray(q, dtype=np.float64))
+  return m.reshape(3, 3)
+
+
+def inertia_tensor(ipos, iquat, diag):
+  r = quat_mat(iquat)
+  return r @ np.diag(diag) @ r.T, np.asarray(ipos)
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_unbatched_fields_identical_across_designs(name):
+  space, state = designs(name, 4)
+  models = [compile_slot_model(space)] + [compile_slot_model(space, *one(space, state, w)) for w in range(4)]
+  differing = set()
+  for attr in dir(models[0]):
+    ref = getattr(models[0], attr, None)
+    if isinstance(ref, np.ndarray) and ref.dtype != object:
+      if any(getattr(m, attr).shape != ref.shape or not np.array_equal(getattr(m, attr), ref) for m in models[1:]):
+        differing.add(attr)
+  assert differing <= set(DESIGN_FIELDS + DERIVED_FIELDS + HOST_ONLY_FIELDS), differing - set(DESIGN_FIELDS + DERIVED_FIELDS)
+  assert not differing & set(SHARED_FIELDS)
+  mjw_fields = set(mjw.Model.__dataclass_fields__)
+  assert not mjw_fields & set(HOST_ONLY_FIELDS) - {"dof_length"}
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_writer_and_set_const_match_the_compiler(name):
+  space, state = designs(name, 4)
+  sm = SupersetModel(space, 4, staging_size=2)  # two staging batches, world 2 left alone
+  worlds = torch.tensor([3, 0, 1])
+  sm.write(state, worlds)
+  v = {f: sm.view(f).double().numpy() for f in DESIGN_FIELDS + DERIVED_FIELDS}
+  for w in worlds.tolist():
+    active = state.slot_active[w].numpy()
+    native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, w))
+    slot_model = compile_slot_model(space, *one(space, state, w))
+    for s in np.nonzero(active)[0]:
+      name_ = space.tree.names[s]
+      b, nb = int(sm.body_of_slot[s]), native.body(name_).id
+      assert v["body_mass"][w, b] == pytest.approx(native.body_mass[nb], rel=1e-6)
+      i_ours, c_ours = inertia_tensor(v["body_ipos"][w, b], v["body_iquat"][w, b], v["body_inertia"][w, b])
+      i_mj, c_mj = inertia_tensor(native.body_ipos[nb], native.body_iquat[nb], native.body_inertia[nb])
+      np.testing.assert_allclose(i_ours, i_mj, atol=1e-6 * max(1.0, np.abs(i_mj).max()))
+      np.testing.assert_allclose(c_ours, c_mj, atol=1e-6)
+      np.testing.assert_allclose(v["body_pos"][w, b], native.body_pos[nb], atol=1e-6)
+      np.testing.assert_allclose(v["body_subtreemass"][w, b], native.body_subtreemass[nb], rtol=1e-5)
+      np.testing.assert_allclose(v["body_invweight0"][w, b], native.body_invweight0[nb], rtol=1e-4, atol=1e-6)
+      g, ng = int(sm.geom_of_slot[s]), native.geom(f"{name_}_geom").id
+      np.testing.assert_allclose(v["geom_size"][w, g], native.geom_size[ng], atol=1e-6)
+      np.testing.assert_allclose(v["geom_pos"][w, g], native.geom_pos[ng], atol=1e-6)
+      z_ours, z_mj = quat_mat(v["geom_quat"][w, g])[:, 2], quat_mat(native.geom_quat[ng])[:, 2]
+      assert abs(abs(z_ours @ z_mj) - 1.0) < 1e-6  # same capsule axis (sign free)
+      np.testing.assert_allclose(v["geom_rbound"][w, g], native.geom_rbound[ng], rtol=1e-6)
+      np.testing.assert_allclose(v["geom_aabb"][w, g].reshape(-1), native.geom_aabb[ng], atol=1e-6)
+      if s > 0:
+        a, na = int(sm.actuator_of_slot[s]), native.actuator(f"{name_}_joint").id
+        assert v["actuator_gear"][w, a, 0] == pytest.approx(native.actuator_gear[na, 0], rel=1e-6)
+        assert v["actuator_acc0"][w, a] == pytest.approx(native.actuator_acc0[na], rel=1e-4)
+        dof, ndof = int(sm.dof_of_slot[s]), native.jnt_dofadr[native.joint(f"{name_}_joint").id]
+        assert v["dof_invweight0"][w, dof] == pytest.approx(native.dof_invweight0[ndof], rel=1e-4)
+    # every batched field of the world row equals the host-compiled slot model of the design
+    for f in ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0", "geom_rbound", "body_mass"):
+      np.testing.assert_allclose(v[f][w], getattr(slot_model, f).reshape(v[f][w].shape), rtol=1e-4, atol=1e-6)
+    absent = ~active
+    assert (v["body_mass"][w, sm.body_of_slot[absent].numpy()] == 0).all()
+    assert (v["actuator_gear"][w, sm.actuator_of_slot[absent].numpy()] == 0).all()
+    assert (sm.geom_active[w, sm.geom_of_slot].numpy() == active).all()
+  # the untouched world keeps the full-tree model
+  np.testing.assert_allclose(v["body_mass"][2], sm.mjm.body_mass, rtol=1e-6)
+
+
+def test_writer_rejects_bad_input():
+  space, state = designs("crawler", 2)
+  sm = SupersetModel(space, 2)
+  with pytest.raises(ValueError, match=r"world indices must be in \[0, 2\)"):
+    sm.write(state, torch.tensor([0, 5]))
+  with pytest.raises(ValueError, match="1-D int64"):
+    sm.write(state, torch.tensor([0.0, 1.0]))
+  with pytest.raises(ValueError, match="must not repeat"):
+    sm.write(state, torch.tensor([1, 1]))
+  active, attrs = space.decode(state).__class__, space.decode(state)
+  attrs.gear[0, 1] = 500.0
+  with pytest.raises(ValueError, match=r"gear 500 of design 0, slot 1 \(1\) is outside \[20.0, 400.0\]"):
+    sm.write_attributes(state.slot_active, attrs, torch.tensor([0, 1]))
+  attrs = space.decode(state)
+  attrs.radius[1, 1] = float("nan")
+  with pytest.raises(ValueError, match="radius nan of design 1"):
+    sm.write_attributes(state.slot_active, attrs, torch.tensor([0, 1]))
+  with pytest.raises(ValueError, match=r"\[K, 29\] bool"):
+    sm.write_attributes(state.slot_active[:, :5], attrs, torch.tensor([0, 1]))
+  with pytest.raises(ValueError, match="num_worlds must be >= 1, got 0"):
+    SupersetModel(space, 0)
+
+
+def run_superset(space, state, steps, controls, *, inflate_absent=None, filter_on=True):
+  """Trajectories [T, N, nq] of the designs in one superset model (mujoco_warp, Warp CPU)."""
+  n = state.num_worlds
+  sm = SupersetModel(space, n)
+  sm.write(state, torch.arange(n))
+  if inflate_absent is not None:
+    size = sm.view("geom_size")
+    absent_geoms = torch.where(state.slot_active, -1, sm.geom_of_slot)
+    for w in range(n):
+      ids = absent_geoms[w][absent_geoms[w] >= 0]
+      size[w, ids, 0] = inflate_absent
+    mjw.set_const(sm.model, sm.data)
+  if not filter_on:
+    sm.model.callback.contactfilter = None
+  qpos, ctrl = wp.to_torch(sm.data.qpos), wp.to_torch(sm.data.ctrl)
+  if space.spec.family == "3d":
+    qpos[:, 2] = 0.4
+  out = []
+  for k in range(steps):
+    ctrl[:] = controls[k]
+    mjw.step(sm.model, sm.data)
+    out.append(qpos.double().clone())
+  return sm, torch.stack(out)
+
+
+def run_native(space, state, w, sm, steps, controls):
+  """Trajectory of world w's exported native model in CPU MuJoCo (float64), in superset qpos layout."""
+  native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, w))
+  data = mujoco.MjData(native)
+  if space.spec.family == "3d":
+    data.qpos[2] = 0.4
+  qmap = [(native.jnt_qposadr[j], sm.mjm.jnt_qposadr[sm.mjm.joint(native.joint(j).name).id],
+           7 if native.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1) for j in range(native.njnt)]
+  amap = [(a, sm.mjm.actuator(native.actuator(a).name).id) for a in range(native.nu)]
+  out = np.zeros((steps, sm.mjm.nq))
+  for k in range(steps):
+    for a, sa in amap:
+      data.ctrl[a] = controls[k, w, sa]
+    mujoco.mj_step(native, data)
+    for na, sa, width in qmap:
+      out[k, sa:sa + width] = data.qpos[na:na + width]
+  return out, [sa + i for _, sa, width in qmap for i in range(width)]
+
+
+C_PARITY = ["cheetah", "swimmer", "glider-regular", "glider-hard", "walker-regular", "walker-medium", "walker-hard"]
+
+
+@pytest.mark.parametrize("name", C_PARITY)
+def test_superset_matches_native_mujoco(name):
+  """Plane and fluid tasks: every world follows its native model in C MuJoCo to float32 noise."""
+  space, state = designs(name)
+  steps = 200
+  controls = torch.rand(steps, N_DESIGNS, space.num_slots - 1, generator=torch.Generator().manual_seed(1)) * 2 - 1
+  sm, traj = run_superset(space, state, steps, controls)
+  for w in range(N_DESIGNS):
+    ref, cols = run_native(space, state, w, sm, steps, controls.numpy())
+    np.testing.assert_allclose(traj[:, w, cols].numpy(), ref[:, cols], atol=2e-4)
+    absent = sm.qpos_of_slot[~state.slot_active[w] & (sm.qpos_of_slot >= 0)]
+    assert (traj[:, w, absent] == 0).all()
