@@ -26,7 +26,7 @@ class BodyGeometry:
     body_pos: [N, S, 3] body frame in the parent frame (root: the root frame's home position).
     bone_end: [N, S, 3] bone end e_b in the root frame.
     fromto: [N, S, 6] capsule start and end in the body frame (root sphere: zeros).
-    geom_pos: [N, S, 3], geom_quat: [N, S, 4] (w, x, y, z; geom z axis along the capsule),
+    geom_pos: [N, S, 3], geom_quat: [N, S, 4] (w, x, y, z; geom z axis from the capsule end to its start),
     geom_size: [N, S, 3] (radius, half-length, 0); sphere (radius, 0, 0).
     mass: [N, S]; inertia: [N, S, 3] principal moments in the geom frame;
     ipos: [N, S, 3] and iquat: [N, S, 4] the inertial frame (= geom frame).
@@ -98,7 +98,7 @@ def body_geometry(space: DesignSpace, active: torch.Tensor, attrs: LimbAttribute
   fromto = torch.cat([start, offset], -1)
   half_length = 0.5 * (length + attrs.ext_start)
   geom_pos = 0.5 * (start + offset)
-  geom_quat = quat_z_to_vec(offset)
+  geom_quat = quat_z_to_vec(start - offset)  # MuJoCo's fromto convention: z from the end to the start
   mass, inertia = capsule_mass_inertia(spec.density, attrs.radius, half_length)
   geom_size = torch.stack([attrs.radius, half_length, torch.zeros_like(half_length)], -1)
   identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64, device=dev).expand(n, S, 4)

@@ -181,3 +181,96 @@ def test_superset_matches_native_mujoco(name):
     np.testing.assert_allclose(traj[:, w, cols].numpy(), ref[:, cols], atol=2e-4)
     absent = sm.qpos_of_slot[~state.slot_active[w] & (sm.qpos_of_slot >= 0)]
     assert (traj[:, w, absent] == 0).all()
+
+
+def run_c(model, steps, controls_by_name, lift):
+  data = mujoco.MjData(model)
+  if lift:
+    data.qpos[2] = 0.4
+  names = [model.joint(j).name for j in range(model.njnt)]
+  traj = {n: [] for n in names}
+  for k in range(steps):
+    for a in range(model.nu):
+      data.ctrl[a] = controls_by_name[model.actuator(a).name][k]
+    mujoco.mj_step(model, data)
+    for j, n in enumerate(names):
+      adr = model.jnt_qposadr[j]
+      traj[n].append(data.qpos[adr:adr + (7 if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1)].copy())
+  return {n: np.array(v) for n, v in traj.items()}
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_slot_construction_is_exact_in_mujoco(name):
+  """In float64 C MuJoCo, a design's slot model (absent slots massless, tiny, motorless) follows
+  the design's native model exactly, contacts (floor, terrain, cube) included, and absent joints stay 0."""
+  space, state = designs(name, 2, seed=5)
+  steps = 150
+  g = np.random.default_rng(2)
+  for w in range(2):
+    native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, w))
+    slot_model = compile_slot_model(space, *one(space, state, w))
+    absent = [slot_model.geom(f"{n}_geom").id for n, a in zip(space.tree.names, state.slot_active[w]) if not a]
+    slot_model.geom_contype[absent] = 0  # the host stand-in for the per-world contact filter
+    slot_model.geom_conaffinity[absent] = 0
+    controls = {slot_model.actuator(a).name: g.uniform(-1, 1, steps) for a in range(slot_model.nu)}
+    ref = run_c(native, steps, controls, space.spec.family == "3d")
+    got = run_c(slot_model, steps, controls, space.spec.family == "3d")
+    for joint, q in ref.items():
+      np.testing.assert_allclose(got[joint], q, atol=1e-9)
+    for joint in set(got) - set(ref):
+      assert np.abs(got[joint]).max() < 1e-12
+
+
+def test_contact_filter_hides_absent_geoms():
+  """Absent capsules inflated to r = 0.3 change nothing with the filter, and a lot without it."""
+  space, state = designs("crawler", 2, seed=7)
+  steps = 60
+  controls = torch.rand(steps, 2, space.num_slots - 1, generator=torch.Generator().manual_seed(3)) * 2 - 1
+  _, tiny = run_superset(space, state, steps, controls)
+  _, filtered = run_superset(space, state, steps, controls, inflate_absent=0.3)
+  _, unfiltered = run_superset(space, state, steps, controls, inflate_absent=0.3, filter_on=False)
+  assert torch.equal(filtered, tiny)
+  assert (unfiltered - tiny).abs().max() > 1e-2
+
+
+@pytest.mark.parametrize("name", ["crawler", "pusher", "terraincrosser"])
+def test_superset_matches_native_mujoco_warp(name):
+  """Contact-rich tasks (plane, cube, gap heightfield): superset worlds follow each design's native
+  model in mujoco_warp to float32 noise (against float64 C MuJoCo these diverge chaotically at
+  impacts, an engine difference that the float64 slot-model test above rules out for the construction)."""
+  space, state = designs(name, 2, seed=11)
+  steps = 150
+  controls = torch.rand(steps, 2, space.num_slots - 1, generator=torch.Generator().manual_seed(4)) * 2 - 1
+  sm, traj = run_superset(space, state, steps, controls)
+  w = 0
+  native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, w))
+  m = mjw.put_model(native)
+  d = mjw.make_data(native, nworld=1, nconmax=64, njmax=256)
+  qpos, ctrl = wp.to_torch(d.qpos), wp.to_torch(d.ctrl)
+  if space.spec.family == "3d":
+    qpos[0, 2] = 0.4
+  amap = torch.tensor([sm.mjm.actuator(native.actuator(a).name).id for a in range(native.nu)])
+  qmap = [(native.jnt_qposadr[j], sm.mjm.jnt_qposadr[sm.mjm.joint(native.joint(j).name).id],
+           7 if native.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1) for j in range(native.njnt)]
+  for k in range(steps):
+    ctrl[0] = controls[k, w, amap]
+    mjw.step(m, d)
+    for na, sa, width in qmap:
+      np.testing.assert_allclose(qpos[0, na:na + width].numpy(), traj[k, w, sa:sa + width].numpy(), atol=1e-4)
+
+
+def test_reference_masses_and_pusher_overlap():
+  expected = {"crawler": (0.3272, 0.0676), "cheetah": (3.6652, 4.0579), "swimmer": (22.2509, 22.2509)}
+  for name, (root, leg) in expected.items():
+    space = DesignSpace(name)
+    native = mujoco.MjModel.from_xml_string(export_mjcf(space, space.initial(1)))
+    assert native.body_mass[native.body("0").id] == pytest.approx(root, abs=1e-4)
+    assert native.body_mass[native.body("1").id] == pytest.approx(leg, abs=1e-4)
+  space = DesignSpace("pusher")
+  native = mujoco.MjModel.from_xml_string(export_mjcf(space, space.initial(1)))
+  assert native.body_mass[native.body("cube").id] == pytest.approx(8.0)
+  data = mujoco.MjData(native)
+  data.qpos[2] = 0.4
+  mujoco.mj_forward(native, data)
+  cube = native.geom("cube_geom").id
+  assert sum(cube in (c.geom[0], c.geom[1]) for c in data.contact[: data.ncon]) == 3
