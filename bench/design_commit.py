@@ -93,7 +93,7 @@ def bench_config(task: str, num_worlds: int, device: torch.device, repeats: int,
         commit[k] = None
         continue
       worlds = torch.randperm(num_worlds, generator=gen, device=device)[:k]
-      commit[k] = median_ms(lambda: sm.write(state, worlds, check=False), commit_repeats, cuda)
+      commit[k] = median_ms(lambda w=worlds: sm.write(state, w, check=False), commit_repeats, cuda)
     full_ms = median_ms(lambda: mjw.set_const(sm.model, sm.data), commit_repeats, cuda)
   return dict(task=task, num_worlds=num_worlds, device=device_name(device), physics_step_ms=step_ms,
               world_steps_per_s=num_worlds / (step_ms * 1e-3), commit_ms={str(k): v for k, v in commit.items()},

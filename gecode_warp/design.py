@@ -140,7 +140,7 @@ class DesignSpace:
     a0, a1 = spec.plane_axes
     values = torch.zeros(tree.num_slots, 5, dtype=torch.float64, device=self.device)
     per_initial = {}
-    for limb, slot in zip(spec.initial, tree.initial_slots):
+    for limb, slot in zip(spec.initial, tree.initial_slots, strict=False):
       per_initial[int(slot)] = (limb.offset[a0], limb.offset[a1], limb.gear, limb.radius, limb.ext_start)
     for s in range(tree.num_slots):
       values[s] = torch.tensor(per_initial[int(tree.ancestor1[s])], dtype=torch.float64)
@@ -210,7 +210,9 @@ class DesignSpace:
     return (active[:, self.children_or_self] & self.child_valid).sum(-1)
 
   # ------------------------------------------------------------------------------- topology [4]
-  def apply_topology(self, state: DesignState, actions: torch.Tensor, worlds: torch.Tensor | None = None) -> DesignState:
+  def apply_topology(
+    self, state: DesignState, actions: torch.Tensor, worlds: torch.Tensor | None = None
+  ) -> DesignState:
     """One simultaneous topology step [4.2]; returns the new state (the input is unchanged).
 
     Args:
@@ -260,7 +262,9 @@ class DesignSpace:
     return DesignState(new_active[:, :S], new_latent[:, :S], new_birth[:, :S], next_birth)
 
   # ------------------------------------------------------------------------------ attributes [5]
-  def apply_attributes(self, state: DesignState, actions: torch.Tensor, worlds: torch.Tensor | None = None) -> DesignState:
+  def apply_attributes(
+    self, state: DesignState, actions: torch.Tensor, worlds: torch.Tensor | None = None
+  ) -> DesignState:
     """The attribute step [5.2]: p' = p + a, stored re-projected as 2/pi asin(sin(pi/2 p')).
 
     Args:
@@ -275,8 +279,9 @@ class DesignSpace:
     if worlds is not None:
       mask = mask & worlds[:, None, None]
     moved = unit_to_latent(latent_to_unit(state.latent + delta))
-    return DesignState(state.slot_active.clone(), torch.where(mask, moved, state.latent), state.birth.clone(),
-                       state.next_birth.clone())
+    return DesignState(
+      state.slot_active.clone(), torch.where(mask, moved, state.latent), state.birth.clone(), state.next_birth.clone()
+    )
 
   def decode(self, state: DesignState) -> LimbAttributes:
     """Physical attributes per slot [5.2]; a designed offset decoding to exactly 0 gets 1e-8 in x."""
@@ -300,7 +305,9 @@ class DesignSpace:
     if not isinstance(tensor, torch.Tensor):
       raise TypeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
     if tuple(tensor.shape) != expected:
-      raise ValueError(f"{name} must have shape {list(expected)} [N, L{', 5' if trailing else ''}], got {list(tensor.shape)}")
+      raise ValueError(
+        f"{name} must have shape {list(expected)} [N, L{', 5' if trailing else ''}], got {list(tensor.shape)}"
+      )
     if tensor.device != state.slot_active.device:
       raise ValueError(f"{name} is on {tensor.device}, the designs are on {state.slot_active.device}")
 

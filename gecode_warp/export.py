@@ -25,4 +25,3 @@ def export_mjcf(space: DesignSpace, state: DesignState, world: int = 0, *, model
   geom = body_geometry(space, one.slot_active, attrs)
   design = to_scene_design(space, one.slot_active, attrs, geom, 0)
   return scene_mjcf(space.spec, space.tree, design, mode="native", model_name=model_name)
-

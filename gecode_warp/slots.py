@@ -90,6 +90,14 @@ def slot_tree(task: str | TaskSpec) -> SlotTree:
     initial_slots[b] = children[p_slot, used[p_slot]]
     used[p_slot] += 1
   return SlotTree(
-    spec=spec, paths=tuple(paths), names=tuple(body_name(p) for p in paths), parent=parent, depth=depth,
-    rank=rank, path_index=path_index, children=children, ancestor1=ancestor1, initial_slots=initial_slots,
+    spec=spec,
+    paths=tuple(paths),
+    names=tuple(body_name(p) for p in paths),
+    parent=parent,
+    depth=depth,
+    rank=rank,
+    path_index=path_index,
+    children=children,
+    ancestor1=ancestor1,
+    initial_slots=initial_slots,
   )

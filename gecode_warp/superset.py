@@ -23,28 +23,58 @@ from .kernels.contact_filter import install_contact_filter
 from .scenes.mjcf import SceneDesign, scene_mjcf
 from .tasks import TaskSpec
 
-DESIGN_FIELDS = ("body_pos", "body_ipos", "body_iquat", "body_mass", "body_inertia", "geom_size", "geom_pos",
-                 "geom_quat", "actuator_gear")
+DESIGN_FIELDS = (
+  "body_pos",
+  "body_ipos",
+  "body_iquat",
+  "body_mass",
+  "body_inertia",
+  "geom_size",
+  "geom_pos",
+  "geom_quat",
+  "actuator_gear",
+)
 """Model fields a design changes (batched per world). Joint axes, ranges, armature and qpos0 are
 fixed per slot, so they stay shared."""
-DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0", "geom_rbound",
-                  "geom_aabb")
+DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0", "geom_rbound", "geom_aabb")
 """Model fields `mujoco_warp.set_const` derives from the design fields (batched per world)."""
-SHARED_FIELDS = ("geom_type", "geom_contype", "geom_conaffinity", "geom_condim", "jnt_type", "jnt_limited",
-                 "jnt_axis", "jnt_range", "jnt_qposadr", "jnt_dofadr", "body_parentid", "body_jntadr",
-                 "body_geomadr", "dof_armature", "dof_damping", "qpos0", "actuator_trnid", "actuator_ctrlrange")
+SHARED_FIELDS = (
+  "geom_type",
+  "geom_contype",
+  "geom_conaffinity",
+  "geom_condim",
+  "jnt_type",
+  "jnt_limited",
+  "jnt_axis",
+  "jnt_range",
+  "jnt_qposadr",
+  "jnt_dofadr",
+  "body_parentid",
+  "body_jntadr",
+  "body_geomadr",
+  "dof_armature",
+  "dof_damping",
+  "qpos0",
+  "actuator_trnid",
+  "actuator_ctrlrange",
+)
 """Fields that must be identical in every design's compiled slot model (checked by the tests)."""
 HOST_ONLY_FIELDS = ("dof_length", "dof_M0", "body_sameframe", "geom_sameframe", "bvh_aabb")
 """Compiled fields that differ between designs but that mujoco_warp does not read (sleeping,
 host BVH and frame shortcuts); the superset keeps the full tree's values, which are valid for all."""
 
 
-def to_scene_design(space: DesignSpace, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry,
-                    world: int) -> SceneDesign:
+def to_scene_design(
+  space: DesignSpace, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry, world: int
+) -> SceneDesign:
   """Host copy of one world's design (a test/export path, not a hot path)."""
-  return SceneDesign(active=active[world].cpu().numpy(), body_pos=geom.body_pos[world].cpu().numpy(),
-                     fromto=geom.fromto[world].cpu().numpy(), radius=attrs.radius[world].cpu().numpy(),
-                     gear=attrs.gear[world].cpu().numpy())
+  return SceneDesign(
+    active=active[world].cpu().numpy(),
+    body_pos=geom.body_pos[world].cpu().numpy(),
+    fromto=geom.fromto[world].cpu().numpy(),
+    radius=attrs.radius[world].cpu().numpy(),
+    gear=attrs.gear[world].cpu().numpy(),
+  )
 
 
 def full_tree_design(space: DesignSpace) -> tuple[torch.Tensor, LimbAttributes]:
@@ -54,8 +84,9 @@ def full_tree_design(space: DesignSpace) -> tuple[torch.Tensor, LimbAttributes]:
   return state.slot_active, space.decode(state)
 
 
-def compile_slot_model(space: DesignSpace, active: torch.Tensor | None = None,
-                       attrs: LimbAttributes | None = None) -> mujoco.MjModel:
+def compile_slot_model(
+  space: DesignSpace, active: torch.Tensor | None = None, attrs: LimbAttributes | None = None
+) -> mujoco.MjModel:
   """Host-compiled slot model of one design (default: the full tree), absent slots massless."""
   if active is None:
     active, attrs = full_tree_design(space)
@@ -86,8 +117,15 @@ class SupersetModel:
     geom_active: [N, ngeom] int32 torch view of the contact filter mask.
   """
 
-  def __init__(self, space: DesignSpace, num_worlds: int, *, staging_size: int = 64,
-               nconmax: int | None = None, njmax: int | None = None):
+  def __init__(
+    self,
+    space: DesignSpace,
+    num_worlds: int,
+    *,
+    staging_size: int = 64,
+    nconmax: int | None = None,
+    njmax: int | None = None,
+  ):
     if num_worlds < 1:
       raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
     if staging_size < 1:
@@ -104,8 +142,9 @@ class SupersetModel:
     hinge = [-1] + [mjm.joint(f"{n}_joint").id for n in tree.names[1:]]
     self.dof_of_slot = torch.tensor([-1 if j < 0 else int(mjm.jnt_dofadr[j]) for j in hinge], device=space.device)
     self.qpos_of_slot = torch.tensor([-1 if j < 0 else int(mjm.jnt_qposadr[j]) for j in hinge], device=space.device)
-    self.actuator_of_slot = torch.tensor([-1] + [mjm.actuator(f"{n}_joint").id for n in tree.names[1:]],
-                                         device=space.device)
+    self.actuator_of_slot = torch.tensor(
+      [-1] + [mjm.actuator(f"{n}_joint").id for n in tree.names[1:]], device=space.device
+    )
     nconmax = nconmax or 4 * tree.num_slots + 16
     njmax = njmax or 4 * nconmax + mjm.nv
     batch = dict.fromkeys(DESIGN_FIELDS + DERIVED_FIELDS, num_worlds)
@@ -126,8 +165,9 @@ class SupersetModel:
     # not depend on the design, and mujoco_warp's set_const gives a slide-only body a nonzero
     # rotational invweight where MuJoCo gives 0
     robot = set(self.body_of_slot.tolist()) | {0}
-    self._static_bodies = torch.tensor([b for b in range(mjm.nbody) if b not in robot], dtype=torch.int64,
-                                       device=space.device)
+    self._static_bodies = torch.tensor(
+      [b for b in range(mjm.nbody) if b not in robot], dtype=torch.int64, device=space.device
+    )
     self._static_invweight = self._main["body_invweight0"][0, self._static_bodies].clone()
 
   def view(self, field: str) -> torch.Tensor:
@@ -150,8 +190,9 @@ class SupersetModel:
       self.space.check_valid(sub)
     self.write_attributes(sub.slot_active, attrs, worlds, check=check)
 
-  def write_attributes(self, active: torch.Tensor, attrs: LimbAttributes, worlds: torch.Tensor, *,
-                       check: bool = True) -> None:
+  def write_attributes(
+    self, active: torch.Tensor, attrs: LimbAttributes, worlds: torch.Tensor, *, check: bool = True
+  ) -> None:
     """Write designs given as active slots [K', S] and physical attributes into rows `worlds` [K']."""
     if check:
       self._check_attributes(active, attrs, worlds)
@@ -159,10 +200,10 @@ class SupersetModel:
     rows = self._design_rows(active, attrs, geom)
     k = self.staging_size
     for start in range(0, worlds.shape[0], k):
-      idx = worlds[start:start + k]
+      idx = worlds[start : start + k]
       n = idx.shape[0]
       for f, value in rows.items():
-        self._stage[f][:n] = value[start:start + n]
+        self._stage[f][:n] = value[start : start + n]
       with wp.ScopedDevice(self.wp_device):
         mjw.set_const(self._stage_model, self._stage_data)
       self._stage["body_invweight0"][:n, self._static_bodies] = self._static_invweight
@@ -192,8 +233,10 @@ class SupersetModel:
 
   def _check_worlds(self, worlds: torch.Tensor) -> None:
     if not isinstance(worlds, torch.Tensor) or worlds.dim() != 1 or worlds.dtype != torch.int64:
-      raise ValueError(f"worlds must be a 1-D int64 tensor, got {getattr(worlds, 'shape', worlds)} "
-                       f"{getattr(worlds, 'dtype', type(worlds).__name__)}")
+      raise ValueError(
+        f"worlds must be a 1-D int64 tensor, got {getattr(worlds, 'shape', worlds)} "
+        f"{getattr(worlds, 'dtype', type(worlds).__name__)}"
+      )
     if worlds.device != self.space.device:
       raise ValueError(f"worlds is on {worlds.device}, the model lives on {self.space.device}")
     if worlds.numel() and (worlds.min() < 0 or worlds.max() >= self.num_worlds):
@@ -215,17 +258,27 @@ class SupersetModel:
     a0, a1 = self.spec.plane_axes
     limbs = active.clone()
     limbs[:, 0] = False
-    checks = [("gear", attrs.gear, bounds.gear, limbs), ("radius", attrs.radius, bounds.radius, limbs),
-              ("ext_start", attrs.ext_start, bounds.ext_start, limbs),
-              ("offset", attrs.offset[..., a0], bounds.offset, limbs), ("offset", attrs.offset[..., a1], bounds.offset, limbs)]
+    checks = [
+      ("gear", attrs.gear, bounds.gear, limbs),
+      ("radius", attrs.radius, bounds.radius, limbs),
+      ("ext_start", attrs.ext_start, bounds.ext_start, limbs),
+      ("offset", attrs.offset[..., a0], bounds.offset, limbs),
+      ("offset", attrs.offset[..., a1], bounds.offset, limbs),
+    ]
     if self.spec.family != "3d":
       root = torch.zeros_like(active)
       root[:, 0] = True
-      checks += [("root radius", attrs.radius, bounds.radius, root), ("root ext_start", attrs.ext_start, bounds.ext_start, root),
-                 ("root offset", attrs.offset[..., a0], bounds.offset, root), ("root offset", attrs.offset[..., a1], bounds.offset, root)]
+      checks += [
+        ("root radius", attrs.radius, bounds.radius, root),
+        ("root ext_start", attrs.ext_start, bounds.ext_start, root),
+        ("root offset", attrs.offset[..., a0], bounds.offset, root),
+        ("root offset", attrs.offset[..., a1], bounds.offset, root),
+      ]
     for name, value, (lo, hi), where in checks:
       bad = where & (~torch.isfinite(value) | (value < lo) | (value > hi))
       if bad.any():
         w, s = (int(i) for i in torch.nonzero(bad)[0])
-        raise ValueError(f"{name} {float(value[w, s]):.6g} of design {w}, slot {s} ({self.space.tree.names[s]}) "
-                         f"is outside [{lo}, {hi}]")
+        raise ValueError(
+          f"{name} {float(value[w, s]):.6g} of design {w}, slot {s} ({self.space.tree.names[s]}) "
+          f"is outside [{lo}, {hi}]"
+        )

@@ -150,9 +150,7 @@ class TaskSpec:
   @property
   def sim_obs_dim(self) -> int:
     """k, the width of the simulator block of one observation row [6.2]."""
-    return {"3d": 17 if self.has_cube else 13, "planar": 6 if self.terrain == "gap" else 5, "swimmer": 4}[
-      self.family
-    ]
+    return {"3d": 17 if self.has_cube else 13, "planar": 6 if self.terrain == "gap" else 5, "swimmer": 4}[self.family]
 
   @property
   def obs_dim(self) -> int:
@@ -185,42 +183,107 @@ _BOUNDS_SWIMMER = AttributeBounds(offset=(-1.5, 1.5), gear=(20.0, 300.0), radius
 _R = 0.707107
 _INITIAL_3D = (
   InitialLimb(parent=-1, offset=(0.0, 0.0, 0.0), ext_start=0.0, radius=0.25),
-  InitialLimb(parent=0, offset=(0.4, 0.4, 0.0), ext_start=0.0, radius=0.08, gear=150.0,
-              axis=(-_R, _R, 0.0), joint_range_deg=30.0),
-  InitialLimb(parent=0, offset=(-0.4, 0.4, 0.0), ext_start=0.0, radius=0.08, gear=150.0,
-              axis=(-_R, -_R, 0.0), joint_range_deg=30.0),
-  InitialLimb(parent=0, offset=(-0.4, -0.4, 0.0), ext_start=0.0, radius=0.08, gear=150.0,
-              axis=(_R, -_R, 0.0), joint_range_deg=30.0),
-  InitialLimb(parent=0, offset=(0.4, -0.4, 0.0), ext_start=0.0, radius=0.08, gear=150.0,
-              axis=(_R, _R, 0.0), joint_range_deg=30.0),
+  InitialLimb(
+    parent=0, offset=(0.4, 0.4, 0.0), ext_start=0.0, radius=0.08, gear=150.0, axis=(-_R, _R, 0.0), joint_range_deg=30.0
+  ),
+  InitialLimb(
+    parent=0,
+    offset=(-0.4, 0.4, 0.0),
+    ext_start=0.0,
+    radius=0.08,
+    gear=150.0,
+    axis=(-_R, -_R, 0.0),
+    joint_range_deg=30.0,
+  ),
+  InitialLimb(
+    parent=0,
+    offset=(-0.4, -0.4, 0.0),
+    ext_start=0.0,
+    radius=0.08,
+    gear=150.0,
+    axis=(_R, -_R, 0.0),
+    joint_range_deg=30.0,
+  ),
+  InitialLimb(
+    parent=0, offset=(0.4, -0.4, 0.0), ext_start=0.0, radius=0.08, gear=150.0, axis=(_R, _R, 0.0), joint_range_deg=30.0
+  ),
 )
 
 
 def _planar_initial(num_legs: int, joint_range_deg: float) -> tuple[InitialLimb, ...]:
   torso = InitialLimb(parent=-1, offset=(0.0, 0.0, -0.2), ext_start=0.2, radius=0.05, friction=0.9)
-  leg = InitialLimb(parent=0, offset=(0.0, 0.0, -0.45), ext_start=0.0, radius=0.05, gear=200.0,
-                    axis=(0.0, -1.0, 0.0), joint_range_deg=joint_range_deg, friction=2.0)
+  leg = InitialLimb(
+    parent=0,
+    offset=(0.0, 0.0, -0.45),
+    ext_start=0.0,
+    radius=0.05,
+    gear=200.0,
+    axis=(0.0, -1.0, 0.0),
+    joint_range_deg=joint_range_deg,
+    friction=2.0,
+  )
   return (torso,) + (leg,) * num_legs
 
 
 _INITIAL_SWIMMER = (
   InitialLimb(parent=-1, offset=(0.0, -1.0, 0.0), ext_start=0.0, radius=0.08),
-  InitialLimb(parent=0, offset=(0.0, -1.0, 0.0), ext_start=0.0, radius=0.08, gear=150.0,
-              axis=(0.0, 0.0, 1.0), joint_range_deg=100.0),
+  InitialLimb(
+    parent=0,
+    offset=(0.0, -1.0, 0.0),
+    ext_start=0.0,
+    radius=0.08,
+    gear=150.0,
+    axis=(0.0, 0.0, 1.0),
+    joint_range_deg=100.0,
+  ),
 )
 
 _COMMON_3D = dict(
-  family="3d", max_children=2, max_depth=4, body_limit=29, topo_index_base=5, bounds=_BOUNDS_3D,
-  design_root_offset=True, initial=_INITIAL_3D, density=5.0, root_sphere_radius=0.25, joint_armature=1.0,
-  joint_damping=1.0, margin=0.01, condim=3, ground_friction=(1.0, 0.5, 0.5), robot_friction_rest=(0.5, 0.5),
-  ctrl_cost_weight=1e-4, reset_qpos_noise=0.1, reset_qvel_noise=0.1, reset_root_z=0.4, design_root_z=0.4,
+  family="3d",
+  max_children=2,
+  max_depth=4,
+  body_limit=29,
+  topo_index_base=5,
+  bounds=_BOUNDS_3D,
+  design_root_offset=True,
+  initial=_INITIAL_3D,
+  density=5.0,
+  root_sphere_radius=0.25,
+  joint_armature=1.0,
+  joint_damping=1.0,
+  margin=0.01,
+  condim=3,
+  ground_friction=(1.0, 0.5, 0.5),
+  robot_friction_rest=(0.5, 0.5),
+  ctrl_cost_weight=1e-4,
+  reset_qpos_noise=0.1,
+  reset_qvel_noise=0.1,
+  reset_root_z=0.4,
+  design_root_z=0.4,
   control_log_std_init=-0.5,
 )
 _COMMON_PLANAR = dict(
-  family="planar", max_depth=4, topo_index_base=5, bounds=_BOUNDS_PLANAR, design_root_offset=True,
-  timestep=0.002, frame_skip=4, density=1000.0, joint_armature=1.0, joint_damping=1.0, margin=0.001, condim=1,
-  ground_friction=(1.0, 0.005, 0.0001), solref=(0.02, 1.0), solimp=(0.8, 0.8, 0.01), ctrl_cost_weight=0.0,
-  min_height=0.7, max_height=2.0, reset_qpos_noise=0.005, reset_qvel_noise=0.005, control_log_std_init=0.0,
+  family="planar",
+  max_depth=4,
+  topo_index_base=5,
+  bounds=_BOUNDS_PLANAR,
+  design_root_offset=True,
+  timestep=0.002,
+  frame_skip=4,
+  density=1000.0,
+  joint_armature=1.0,
+  joint_damping=1.0,
+  margin=0.001,
+  condim=1,
+  ground_friction=(1.0, 0.005, 0.0001),
+  solref=(0.02, 1.0),
+  solimp=(0.8, 0.8, 0.01),
+  ctrl_cost_weight=0.0,
+  min_height=0.7,
+  max_height=2.0,
+  reset_qpos_noise=0.005,
+  reset_qvel_noise=0.005,
+  control_log_std_init=0.0,
 )
 
 
@@ -231,8 +294,17 @@ def _crawler_like(name: str, **kw) -> TaskSpec:
 
 
 def _walker(name: str, max_children: int, max_depth: int, body_limit: int) -> TaskSpec:
-  return TaskSpec(**dict(_COMMON_PLANAR, name=name, max_children=max_children, max_depth=max_depth,
-                         body_limit=body_limit, initial=_planar_initial(2, 180.0), max_pitch_deg=60.0))
+  return TaskSpec(
+    **dict(
+      _COMMON_PLANAR,
+      name=name,
+      max_children=max_children,
+      max_depth=max_depth,
+      body_limit=body_limit,
+      initial=_planar_initial(2, 180.0),
+      max_pitch_deg=60.0,
+    )
+  )
 
 
 def _one_leg_planar(name: str, **kw) -> TaskSpec:
@@ -243,20 +315,64 @@ _TASKS: dict[str, TaskSpec] = {
   spec.name: spec
   for spec in (
     _crawler_like("crawler"),
-    _crawler_like("stepper", timestep=0.002, terrain="stairs", floor_half_size=30.0, floor_group=1,
-                  min_height=0.0, max_height=None, max_tilt_deg=90.0),
-    _crawler_like("stepper-hard", timestep=0.002, terrain="stairs_hard", floor_half_size=30.0, floor_group=1,
-                  min_height=0.0, max_height=None, max_tilt_deg=90.0),
+    _crawler_like(
+      "stepper",
+      timestep=0.002,
+      terrain="stairs",
+      floor_half_size=30.0,
+      floor_group=1,
+      min_height=0.0,
+      max_height=None,
+      max_tilt_deg=90.0,
+    ),
+    _crawler_like(
+      "stepper-hard",
+      timestep=0.002,
+      terrain="stairs_hard",
+      floor_half_size=30.0,
+      floor_group=1,
+      min_height=0.0,
+      max_height=None,
+      max_tilt_deg=90.0,
+    ),
     _crawler_like("pusher", has_cube=True, cube_lateral_weight=0.1, cube_proximity_weight=1.0),
-    _one_leg_planar("terraincrosser", initial=_planar_initial(1, 60.0), terrain="gap", min_height=1.0,
-                    max_pitch_deg=20.0, lift_step=0.05, control_log_std_init=-0.5),
+    _one_leg_planar(
+      "terraincrosser",
+      initial=_planar_initial(1, 60.0),
+      terrain="gap",
+      min_height=1.0,
+      max_pitch_deg=20.0,
+      lift_step=0.05,
+      control_log_std_init=-0.5,
+    ),
     _one_leg_planar("cheetah", initial=_planar_initial(1, 360.0), max_pitch_deg=20.0),
     TaskSpec(
-      name="swimmer", family="swimmer", max_children=3, max_depth=4, body_limit=14, topo_index_base=4,
-      bounds=_BOUNDS_SWIMMER, design_root_offset=True, initial=_INITIAL_SWIMMER, timestep=0.01, density=1000.0,
-      joint_armature=0.1, joint_damping=0.0, margin=0.001, condim=1, ground_friction=(1.0, 0.005, 0.0001),
-      floor_z=-0.1, floor_half_size=40.0, fluid_density=4000.0, fluid_viscosity=0.1, ctrl_cost_weight=1e-4,
-      min_height=None, max_height=None, check_finite=False, reset_qpos_noise=0.1, reset_qvel_noise=0.1,
+      name="swimmer",
+      family="swimmer",
+      max_children=3,
+      max_depth=4,
+      body_limit=14,
+      topo_index_base=4,
+      bounds=_BOUNDS_SWIMMER,
+      design_root_offset=True,
+      initial=_INITIAL_SWIMMER,
+      timestep=0.01,
+      density=1000.0,
+      joint_armature=0.1,
+      joint_damping=0.0,
+      margin=0.001,
+      condim=1,
+      ground_friction=(1.0, 0.005, 0.0001),
+      floor_z=-0.1,
+      floor_half_size=40.0,
+      fluid_density=4000.0,
+      fluid_viscosity=0.1,
+      ctrl_cost_weight=1e-4,
+      min_height=None,
+      max_height=None,
+      check_finite=False,
+      reset_qpos_noise=0.1,
+      reset_qvel_noise=0.1,
       control_log_std_init=0.0,
     ),
     _walker("glider-regular", 1, 3, 5),

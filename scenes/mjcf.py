@@ -49,8 +49,9 @@ def _contact_attrs(spec, *, robot: bool) -> str:
     attrs.append(f'contype="1" conaffinity="0" condim="{spec.condim}" density="{_f(spec.density)}"')
   else:
     conaffinity = 0 if spec.family == "swimmer" else 1
-    attrs.append(f'contype="1" conaffinity="{conaffinity}" condim="{spec.ground_condim}" '
-                 f'friction="{_f(*spec.ground_friction)}"')
+    attrs.append(
+      f'contype="1" conaffinity="{conaffinity}" condim="{spec.ground_condim}" friction="{_f(*spec.ground_friction)}"'
+    )
   return " ".join(attrs)
 
 
@@ -59,12 +60,16 @@ def _root_joints(spec) -> list[str]:
     return ['<freejoint name="root"/>']
   joint = f'armature="{_f(spec.joint_armature if spec.family == "swimmer" else 0.0)}" damping="0" stiffness="0" limited="false"'
   if spec.family == "planar":
-    return [f'<joint name="rootx" type="slide" axis="1 0 0" {joint}/>',
-            f'<joint name="rootz" type="slide" axis="0 0 1" ref="1.25" {joint}/>',
-            f'<joint name="rooty" type="hinge" axis="0 1 0" {joint}/>']
-  return [f'<joint name="slider1" type="slide" axis="1 0 0" {joint}/>',
-          f'<joint name="slider2" type="slide" axis="0 1 0" {joint}/>',
-          f'<joint name="rot" type="hinge" axis="0 0 1" {joint}/>']
+    return [
+      f'<joint name="rootx" type="slide" axis="1 0 0" {joint}/>',
+      f'<joint name="rootz" type="slide" axis="0 0 1" ref="1.25" {joint}/>',
+      f'<joint name="rooty" type="hinge" axis="0 1 0" {joint}/>',
+    ]
+  return [
+    f'<joint name="slider1" type="slide" axis="1 0 0" {joint}/>',
+    f'<joint name="slider2" type="slide" axis="0 1 0" {joint}/>',
+    f'<joint name="rot" type="hinge" axis="0 0 1" {joint}/>',
+  ]
 
 
 def scene_mjcf(spec, tree, design: SceneDesign, *, mode: str = "native", model_name: str | None = None) -> str:
@@ -85,11 +90,15 @@ def scene_mjcf(spec, tree, design: SceneDesign, *, mode: str = "native", model_n
     else:
       limb = spec.initial[list(tree.initial_slots).index(int(tree.ancestor1[slot]))]
       axis, rng = limb.axis, limb.joint_range_deg
-      lines.append(f'{inner}<joint name="{name}_joint" type="hinge" pos="0 0 0" axis="{_f(*axis)}" '
-                   f'range="{_f(-rng, rng)}" limited="true" armature="{_f(spec.joint_armature)}" '
-                   f'damping="{_f(spec.joint_damping)}"/>')
-      motors.append(f'<motor name="{name}_joint" joint="{name}_joint" gear="{_f(design.gear[slot] if active else 0.0)}" '
-                    f'ctrllimited="true" ctrlrange="-1 1"/>')
+      lines.append(
+        f'{inner}<joint name="{name}_joint" type="hinge" pos="0 0 0" axis="{_f(*axis)}" '
+        f'range="{_f(-rng, rng)}" limited="true" armature="{_f(spec.joint_armature)}" '
+        f'damping="{_f(spec.joint_damping)}"/>'
+      )
+      motors.append(
+        f'<motor name="{name}_joint" joint="{name}_joint" gear="{_f(design.gear[slot] if active else 0.0)}" '
+        f'ctrllimited="true" ctrlrange="-1 1"/>'
+      )
     friction = spec.initial[0].friction if slot == 0 else spec.initial[int(tree.initial_slots[1])].friction
     geom = f'name="{name}_geom" friction="{_f(friction)} {rest}" {robot_contact}'
     if not active:
@@ -98,8 +107,9 @@ def scene_mjcf(spec, tree, design: SceneDesign, *, mode: str = "native", model_n
     elif slot == 0 and spec.family == "3d":
       lines.append(f'{inner}<geom {geom} type="sphere" pos="0 0 0" size="{_f(design.radius[0])}"/>')
     else:
-      lines.append(f'{inner}<geom {geom} type="capsule" fromto="{_f(*design.fromto[slot])}" '
-                   f'size="{_f(design.radius[slot])}"/>')
+      lines.append(
+        f'{inner}<geom {geom} type="capsule" fromto="{_f(*design.fromto[slot])}" size="{_f(design.radius[slot])}"/>'
+      )
     for child in tree.children[slot]:
       if child >= 0 and (mode == "slot" or design.active[child]):
         lines += body_xml(int(child), inner)
@@ -107,20 +117,29 @@ def scene_mjcf(spec, tree, design: SceneDesign, *, mode: str = "native", model_n
     return lines
 
   robot = body_xml(0, "    ")
-  ground = terrain.terrain_xml(spec.terrain, ground_attrs=_contact_attrs(spec, robot=False),
-                               floor_half_size=spec.floor_half_size, floor_group=spec.floor_group,
-                               floor_z=spec.floor_z)
-  fluid = (f' density="{_f(spec.fluid_density)}" viscosity="{_f(spec.fluid_viscosity)}"'
-           if spec.fluid_density or spec.fluid_viscosity else "")
+  ground = terrain.terrain_xml(
+    spec.terrain,
+    ground_attrs=_contact_attrs(spec, robot=False),
+    floor_half_size=spec.floor_half_size,
+    floor_group=spec.floor_group,
+    floor_z=spec.floor_z,
+  )
+  fluid = (
+    f' density="{_f(spec.fluid_density)}" viscosity="{_f(spec.fluid_viscosity)}"'
+    if spec.fluid_density or spec.fluid_viscosity
+    else ""
+  )
   cube = []
   if spec.has_cube:
     joint = 'limited="true" damping="5" armature="1"'
-    cube = ['    <body name="cube" pos="0 0 0">',
-            f'      <joint name="cube_x" type="slide" axis="1 0 0" range="0 200" {joint}/>',
-            f'      <joint name="cube_y" type="slide" axis="0 1 0" range="-100 100" {joint}/>',
-            f'      <geom name="cube_geom" type="box" size="1 1 1" pos="1.2 0 1.02" density="1" friction="0 0 0" '
-            f'contype="1" conaffinity="1" condim="3" margin="{_f(spec.contact_margin)}"/>',
-            "    </body>"]
+    cube = [
+      '    <body name="cube" pos="0 0 0">',
+      f'      <joint name="cube_x" type="slide" axis="1 0 0" range="0 200" {joint}/>',
+      f'      <joint name="cube_y" type="slide" axis="0 1 0" range="-100 100" {joint}/>',
+      f'      <geom name="cube_geom" type="box" size="1 1 1" pos="1.2 0 1.02" density="1" friction="0 0 0" '
+      f'contype="1" conaffinity="1" condim="3" margin="{_f(spec.contact_margin)}"/>',
+      "    </body>",
+    ]
   parts = [
     f'<mujoco model="{model_name or spec.name}">',
     '  <compiler angle="degree" inertiafromgeom="auto"/>',

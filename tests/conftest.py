@@ -1,5 +1,5 @@
-"""Test set-up: everything runs on the Warp CPU device, quietly."""
+"""Test set-up: everything runs on the Warp CPU device, without Warp's per-module log lines."""
 
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING

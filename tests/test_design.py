@@ -36,9 +36,16 @@ def actions(space, n, **row_class):
 def test_golden_initial_latents():
   crawler = DesignSpace("crawler")
   lat = crawler.initial(1).latent[0, crawler.tree.initial_slots]
-  expected = torch.tensor([[0, 0, 0, 0, 0], [0.590334, 0.590334, -0.204539, 0.281966, -1],
-                           [-0.590334, 0.590334, -0.204539, 0.281966, -1], [-0.590334, -0.590334, -0.204539, 0.281966, -1],
-                           [0.590334, -0.590334, -0.204539, 0.281966, -1]], dtype=torch.float64)
+  expected = torch.tensor(
+    [
+      [0, 0, 0, 0, 0],
+      [0.590334, 0.590334, -0.204539, 0.281966, -1],
+      [-0.590334, 0.590334, -0.204539, 0.281966, -1],
+      [-0.590334, -0.590334, -0.204539, 0.281966, -1],
+      [0.590334, -0.590334, -0.204539, 0.281966, -1],
+    ],
+    dtype=torch.float64,
+  )
   torch.testing.assert_close(lat, expected, atol=1e-6, rtol=0)
   for name, legs in (("cheetah", 1), ("walker-hard", 2), ("glider-regular", 2)):
     space = DesignSpace(name)
@@ -48,8 +55,10 @@ def test_golden_initial_latents():
     torch.testing.assert_close(lat, torch.stack([root] + [leg] * legs), atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("name,indices,depths", [("crawler", [0, 1, 2, 3, 4], [0, 1, 1, 1, 1]),
-                                                  ("cheetah", [0, 1], [0, 1]), ("walker-hard", [0, 1, 2], [0, 1, 1])])
+@pytest.mark.parametrize(
+  "name,indices,depths",
+  [("crawler", [0, 1, 2, 3, 4], [0, 1, 1, 1, 1]), ("cheetah", [0, 1], [0, 1]), ("walker-hard", [0, 1, 2], [0, 1, 1])],
+)
 def test_initial_rows(name, indices, depths):
   space = DesignSpace(name)
   state = space.initial(3)
@@ -84,8 +93,12 @@ def test_crawler_cloning_bones():
   attrs = space.decode(state)
   geom = body_geometry(space, state.slot_active, attrs)
   slot = {n: i for i, n in enumerate(space.tree.names)}
-  bones = {"1": ((0, 0, 0), (0.4, 0.4, 0)), "11": ((0.4, 0.4, 0), (0.8, 0.8, 0)), "21": ((0.4, 0.4, 0), (0.8, 0.8, 0)),
-           "111": ((0.8, 0.8, 0), (1.2, 1.2, 0))}
+  bones = {
+    "1": ((0, 0, 0), (0.4, 0.4, 0)),
+    "11": ((0.4, 0.4, 0), (0.8, 0.8, 0)),
+    "21": ((0.4, 0.4, 0), (0.8, 0.8, 0)),
+    "111": ((0.8, 0.8, 0), (1.2, 1.2, 0)),
+  }
   for name, (start, end) in bones.items():
     s = slot[name]
     bone_start = geom.bone_end[0, space.parent[s]]
@@ -123,7 +136,9 @@ def test_attribute_pads_and_frozen_root():
   frozen = DesignSpace(paper_variant(planar.spec))
   delta = torch.full((1, planar.num_slots, 5), 0.3, dtype=torch.float64)
   assert planar.apply_attributes(planar.initial(1), delta).latent[0, 0, 1] != planar.initial_latent[0, 1]
-  assert frozen.apply_attributes(frozen.initial(1), delta).latent[0, 0, :2].tolist() == frozen.initial_latent[0, :2].tolist()
+  assert (
+    frozen.apply_attributes(frozen.initial(1), delta).latent[0, 0, :2].tolist() == frozen.initial_latent[0, :2].tolist()
+  )
 
 
 def test_zero_offset_gets_epsilon():

@@ -10,8 +10,14 @@ import warp as wp
 
 from gecode_warp import TASK_NAMES, DesignSpace
 from gecode_warp.export import export_mjcf
-from gecode_warp.superset import (DERIVED_FIELDS, DESIGN_FIELDS, HOST_ONLY_FIELDS, SHARED_FIELDS, SupersetModel,
-                                  compile_slot_model)
+from gecode_warp.superset import (
+  DERIVED_FIELDS,
+  DESIGN_FIELDS,
+  HOST_ONLY_FIELDS,
+  SHARED_FIELDS,
+  SupersetModel,
+  compile_slot_model,
+)
 
 N_DESIGNS = 3
 
@@ -47,7 +53,9 @@ def test_unbatched_fields_identical_across_designs(name):
     if isinstance(ref, np.ndarray) and ref.dtype != object:
       if any(getattr(m, attr).shape != ref.shape or not np.array_equal(getattr(m, attr), ref) for m in models[1:]):
         differing.add(attr)
-  assert differing <= set(DESIGN_FIELDS + DERIVED_FIELDS + HOST_ONLY_FIELDS), differing - set(DESIGN_FIELDS + DERIVED_FIELDS)
+  assert differing <= set(DESIGN_FIELDS + DERIVED_FIELDS + HOST_ONLY_FIELDS), differing - set(
+    DESIGN_FIELDS + DERIVED_FIELDS
+  )
   assert not differing & set(SHARED_FIELDS)
   mjw_fields = set(mjw.Model.__dataclass_fields__)
   assert not mjw_fields & set(HOST_ONLY_FIELDS) - {"dof_length"}
@@ -108,7 +116,7 @@ def test_writer_rejects_bad_input():
     sm.write(state, torch.tensor([0.0, 1.0]))
   with pytest.raises(ValueError, match="must not repeat"):
     sm.write(state, torch.tensor([1, 1]))
-  active, attrs = space.decode(state).__class__, space.decode(state)
+  attrs = space.decode(state)
   attrs.gear[0, 1] = 500.0
   with pytest.raises(ValueError, match=r"gear 500 of design 0, slot 1 \(1\) is outside \[20.0, 400.0\]"):
     sm.write_attributes(state.slot_active, attrs, torch.tensor([0, 1]))
@@ -153,8 +161,14 @@ def run_native(space, state, w, sm, steps, controls):
   data = mujoco.MjData(native)
   if space.spec.family == "3d":
     data.qpos[2] = 0.4
-  qmap = [(native.jnt_qposadr[j], sm.mjm.jnt_qposadr[sm.mjm.joint(native.joint(j).name).id],
-           7 if native.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1) for j in range(native.njnt)]
+  qmap = [
+    (
+      native.jnt_qposadr[j],
+      sm.mjm.jnt_qposadr[sm.mjm.joint(native.joint(j).name).id],
+      7 if native.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1,
+    )
+    for j in range(native.njnt)
+  ]
   amap = [(a, sm.mjm.actuator(native.actuator(a).name).id) for a in range(native.nu)]
   out = np.zeros((steps, sm.mjm.nq))
   for k in range(steps):
@@ -162,7 +176,7 @@ def run_native(space, state, w, sm, steps, controls):
       data.ctrl[a] = controls[k, w, sa]
     mujoco.mj_step(native, data)
     for na, sa, width in qmap:
-      out[k, sa:sa + width] = data.qpos[na:na + width]
+      out[k, sa : sa + width] = data.qpos[na : na + width]
   return out, [sa + i for _, sa, width in qmap for i in range(width)]
 
 
@@ -195,7 +209,7 @@ def run_c(model, steps, controls_by_name, lift):
     mujoco.mj_step(model, data)
     for j, n in enumerate(names):
       adr = model.jnt_qposadr[j]
-      traj[n].append(data.qpos[adr:adr + (7 if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1)].copy())
+      traj[n].append(data.qpos[adr : adr + (7 if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1)].copy())
   return {n: np.array(v) for n, v in traj.items()}
 
 
@@ -209,7 +223,7 @@ def test_slot_construction_is_exact_in_mujoco(name):
   for w in range(2):
     native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, w))
     slot_model = compile_slot_model(space, *one(space, state, w))
-    absent = [slot_model.geom(f"{n}_geom").id for n, a in zip(space.tree.names, state.slot_active[w]) if not a]
+    absent = [slot_model.geom(f"{n}_geom").id for n, a in zip(space.tree.names, state.slot_active[w], strict=False) if not a]
     slot_model.geom_contype[absent] = 0  # the host stand-in for the per-world contact filter
     slot_model.geom_conaffinity[absent] = 0
     controls = {slot_model.actuator(a).name: g.uniform(-1, 1, steps) for a in range(slot_model.nu)}
@@ -250,13 +264,19 @@ def test_superset_matches_native_mujoco_warp(name):
   if space.spec.family == "3d":
     qpos[0, 2] = 0.4
   amap = torch.tensor([sm.mjm.actuator(native.actuator(a).name).id for a in range(native.nu)])
-  qmap = [(native.jnt_qposadr[j], sm.mjm.jnt_qposadr[sm.mjm.joint(native.joint(j).name).id],
-           7 if native.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1) for j in range(native.njnt)]
+  qmap = [
+    (
+      native.jnt_qposadr[j],
+      sm.mjm.jnt_qposadr[sm.mjm.joint(native.joint(j).name).id],
+      7 if native.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else 1,
+    )
+    for j in range(native.njnt)
+  ]
   for k in range(steps):
     ctrl[0] = controls[k, w, amap]
     mjw.step(m, d)
     for na, sa, width in qmap:
-      np.testing.assert_allclose(qpos[0, na:na + width].numpy(), traj[k, w, sa:sa + width].numpy(), atol=1e-4)
+      np.testing.assert_allclose(qpos[0, na : na + width].numpy(), traj[k, w, sa : sa + width].numpy(), atol=1e-4)
 
 
 def test_reference_masses_and_pusher_overlap():

@@ -55,7 +55,12 @@ def test_specs_are_frozen():
 
 def test_terminations_follow_the_code_by_default_and_paper_on_request():
   stepper = get_task("stepper")
-  assert (stepper.min_height, stepper.max_height, stepper.max_tilt_deg, stepper.height_reference) == (0.0, None, 90.0, "absolute")
+  assert (stepper.min_height, stepper.max_height, stepper.max_tilt_deg, stepper.height_reference) == (
+    0.0,
+    None,
+    90.0,
+    "absolute",
+  )
   paper = paper_variant(stepper)
   assert paper.dt == pytest.approx(0.04)
   assert (paper.max_height, paper.height_reference, paper.tilt_strict) == (2.0, "ground", True)
