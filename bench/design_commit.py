@@ -24,9 +24,7 @@ from pathlib import Path
 import torch
 import warp as wp
 
-wp.config.quiet = True
-if hasattr(wp, "LOG_WARNING"):  # warp >= 1.19 ignores `quiet`; the init banner and module loads log at INFO
-  wp.config.log_level = wp.LOG_WARNING
+wp.config.log_level = wp.LOG_WARNING  # hide Warp's init banner and per-module load lines
 
 import mujoco_warp as mjw  # noqa: E402
 
@@ -58,8 +56,9 @@ def median_ms(fn, repeats: int, cuda: bool) -> float:
   return statistics.median(times)
 
 
-def bench_config(task: str, num_worlds: int, device: torch.device, repeats: int, commit_repeats: int,
-                 seed: int) -> dict:
+def bench_config(
+  task: str, num_worlds: int, device: torch.device, repeats: int, commit_repeats: int, seed: int
+) -> dict:
   """All measurements for one task and world count; returns the raw numbers."""
   cuda = device.type == "cuda"
   gen = torch.Generator(device=device).manual_seed(seed)
@@ -95,10 +94,19 @@ def bench_config(task: str, num_worlds: int, device: torch.device, repeats: int,
       worlds = torch.randperm(num_worlds, generator=gen, device=device)[:k]
       commit[k] = median_ms(lambda w=worlds: sm.write(state, w, check=False), commit_repeats, cuda)
     full_ms = median_ms(lambda: mjw.set_const(sm.model, sm.data), commit_repeats, cuda)
-  return dict(task=task, num_worlds=num_worlds, device=device_name(device), physics_step_ms=step_ms,
-              world_steps_per_s=num_worlds / (step_ms * 1e-3), commit_ms={str(k): v for k, v in commit.items()},
-              full_set_const_ms=full_ms, step_repeats=repeats, commit_repeats=commit_repeats,
-              staging_size=sm.staging_size, qpos_finite=finite)
+  return dict(
+    task=task,
+    num_worlds=num_worlds,
+    device=device_name(device),
+    physics_step_ms=step_ms,
+    world_steps_per_s=num_worlds / (step_ms * 1e-3),
+    commit_ms={str(k): v for k, v in commit.items()},
+    full_set_const_ms=full_ms,
+    step_repeats=repeats,
+    commit_repeats=commit_repeats,
+    staging_size=sm.staging_size,
+    qpos_finite=finite,
+  )
 
 
 def device_name(device: torch.device) -> str:
@@ -144,9 +152,13 @@ def main() -> None:
       t0 = time.perf_counter()
       r = bench_config(task, n, device, repeats, commit_repeats, args.seed)
       rows.append(r)
-      print(f"[design_commit] {task} N={n} {r['device']}: step {r['physics_step_ms']:.3f} ms, commit "
-            f"{', '.join(f'{k}={fmt(v)}' for k, v in r['commit_ms'].items())} ms, full set_const "
-            f"{r['full_set_const_ms']:.3f} ms ({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+      print(
+        f"[design_commit] {task} N={n} {r['device']}: step {r['physics_step_ms']:.3f} ms, commit "
+        f"{', '.join(f'{k}={fmt(v)}' for k, v in r['commit_ms'].items())} ms, full set_const "
+        f"{r['full_set_const_ms']:.3f} ms ({time.perf_counter() - t0:.1f} s)",
+        file=sys.stderr,
+        flush=True,
+      )
   table = markdown_table(rows)
   print(table)
   if args.out is not None:

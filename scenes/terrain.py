@@ -171,7 +171,8 @@ def terrain_xml(
     asset = _hfield_asset("terrain_gap", gap_column_levels(), size)
     names = tuple(f"gap_field_{i + 1}" for i in range(len(GAP_CENTRES_X)))
     geoms = "\n".join(
-      _hfield_geom(n, "terrain_gap", x, GAP_BASE_Z, floor_group, ground_attrs) for n, x in zip(names, GAP_CENTRES_X, strict=False)
+      _hfield_geom(n, "terrain_gap", x, GAP_BASE_Z, floor_group, ground_attrs)
+      for n, x in zip(names, GAP_CENTRES_X, strict=False)
     )
     return TerrainXml(asset, geoms, names)
   if kind in _STAIRS:
@@ -179,7 +180,9 @@ def terrain_xml(
     size = (STAIRS_HALF_X, half_y, elevation, STAIRS_BASE_DEPTH)
     asset = _hfield_asset(f"terrain_{kind}", stairs_column_levels(), size)
     names = tuple(f"stair_flight_{i + 1}" for i in range(len(flights)))
-    flight_geoms = [_hfield_geom(n, f"terrain_{kind}", x, z, 1, ground_attrs) for n, (x, z) in zip(names, flights, strict=False)]
+    flight_geoms = [
+      _hfield_geom(n, f"terrain_{kind}", x, z, 1, ground_attrs) for n, (x, z) in zip(names, flights, strict=False)
+    ]
     geoms = "\n".join([_plane_geom(floor_half_size, 1, ground_attrs), *flight_geoms])
     return TerrainXml(asset, geoms, ("floor", *names))
   raise ValueError(f"unknown terrain kind {kind!r}; valid kinds: {', '.join(TERRAINS)}")

@@ -223,7 +223,9 @@ def test_slot_construction_is_exact_in_mujoco(name):
   for w in range(2):
     native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, w))
     slot_model = compile_slot_model(space, *one(space, state, w))
-    absent = [slot_model.geom(f"{n}_geom").id for n, a in zip(space.tree.names, state.slot_active[w], strict=False) if not a]
+    absent = [
+      slot_model.geom(f"{n}_geom").id for n, a in zip(space.tree.names, state.slot_active[w], strict=False) if not a
+    ]
     slot_model.geom_contype[absent] = 0  # the host stand-in for the per-world contact filter
     slot_model.geom_conaffinity[absent] = 0
     controls = {slot_model.actuator(a).name: g.uniform(-1, 1, steps) for a in range(slot_model.nu)}

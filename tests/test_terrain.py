@@ -166,8 +166,10 @@ def test_gap_levels_give_table_intervals():
   z = -1.5 + 2.0 * terrain.gap_column_levels() / 246.0
   ups = np.flatnonzero(~above[:-1] & above[1:])
   downs = np.flatnonzero(above[:-1] & ~above[1:])
+
   def cross(c):
     return x[c] + (-0.5 - z[c]) / (z[c + 1] - z[c]) * (x[c + 1] - x[c])
+
   starts, ends = [cross(c) for c in ups], [cross(c) for c in downs] + [49.0]
   np.testing.assert_allclose(np.c_[starts, ends], INTERVALS_1, atol=1e-3)
 
