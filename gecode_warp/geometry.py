@@ -13,9 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from .design import DesignSpace, LimbAttributes
-
-ABSENT_GEOM_SIZE = 1e-4
-"""Radius and half-length of the tiny capsule an absent slot carries at its joint anchor."""
+from .scenes.mjcf import ABSENT_GEOM_SIZE
 
 
 @dataclass

@@ -16,6 +16,8 @@ import numpy as np
 
 from . import terrain
 
+ABSENT_GEOM_SIZE = 1e-4
+"""Radius and half-length of the tiny capsule an absent slot carries at its joint anchor."""
 ABSENT_MASS = 1e-6
 ABSENT_INERTIA = 1e-9
 
@@ -102,7 +104,7 @@ def scene_mjcf(spec, tree, design: SceneDesign, *, mode: str = "native", model_n
     friction = spec.initial[0].friction if slot == 0 else spec.initial[int(tree.initial_slots[1])].friction
     geom = f'name="{name}_geom" friction="{_f(friction)} {rest}" {robot_contact}'
     if not active:
-      lines.append(f'{inner}<geom {geom} type="capsule" size="{_f(1e-4, 1e-4)}"/>')
+      lines.append(f'{inner}<geom {geom} type="capsule" size="{_f(ABSENT_GEOM_SIZE, ABSENT_GEOM_SIZE)}"/>')
       lines.append(f'{inner}<inertial pos="0 0 0" mass="{_f(ABSENT_MASS)}" diaginertia="{_f(*[ABSENT_INERTIA] * 3)}"/>')
     elif slot == 0 and spec.family == "3d":
       lines.append(f'{inner}<geom {geom} type="sphere" pos="0 0 0" size="{_f(design.radius[0])}"/>')

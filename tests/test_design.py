@@ -248,3 +248,15 @@ def test_bad_input_raises():
   with pytest.raises(ValueError, match=r"worlds \[1\]: sibling ranks not compact"):
     space.check_valid(broken)
   assert math.isfinite(float(state.latent.sum()))
+
+
+def test_reset_worlds_restores_only_the_masked_worlds():
+  space = DesignSpace("walker-medium")
+  state = space.random(4, torch.Generator().manual_seed(9))
+  before = state.clone()
+  mask = torch.tensor([True, False, True, False])
+  space.reset_worlds(state, mask)
+  init = space.initial(4)
+  for field in ("slot_active", "latent", "birth", "next_birth"):
+    assert torch.equal(getattr(state, field)[mask], getattr(init, field)[mask])
+    assert torch.equal(getattr(state, field)[~mask], getattr(before, field)[~mask])
