@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 import warp as wp
+from gecode_warp.kernels.contact_filter import install_contact_filter
 
 from gecode_warp import TASK_NAMES, DesignSpace
 from gecode_warp.export import export_mjcf
@@ -262,6 +263,7 @@ def test_superset_matches_native_mujoco_warp(name):
   native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, w))
   m = mjw.put_model(native)
   d = mjw.make_data(native, nworld=1, nconmax=64, njmax=256)
+  install_contact_filter(m, wp.array(np.ones((1, native.ngeom), np.int32), dtype=int))  # same heightfield fix
   qpos, ctrl = wp.to_torch(d.qpos), wp.to_torch(d.ctrl)
   if space.spec.family == "3d":
     qpos[0, 2] = 0.4

@@ -1,0 +1,69 @@
+"""The contact filter's heightfield correction: mujoco_warp contact distances on the gap terrain
+and the stairs equal MuJoCo's (the raw mujoco_warp 4.0.0 values are biased by 1.5 x margin)."""
+
+import mujoco
+import mujoco_warp as mjw
+import numpy as np
+import pytest
+import torch
+import warp as wp
+from gecode_warp.kernels.contact_filter import install_contact_filter
+
+from gecode_warp import DesignSpace
+from gecode_warp.export import export_mjcf
+
+# task, world placements (root slide x, root height) over the terrain, and the geom whose contact is checked
+CASES = {
+  # TerrainCrosser: foot bottom 0.05 below the torso frame offset; platform top 0.5 at x in [-1.33, 0.94]
+  "terraincrosser": [
+    (-0.6 + 0.3 * i, 1.25 - 0.05 + gap) for i, gap in enumerate((0.0005, 0.0002, -0.001, -0.003, 0.002))
+  ],
+  # Stepper: root sphere (r 0.25) above the first tread (z 0.395, x in [2.5, 4.49]), legs within it
+  "stepper": [(3.1 + 0.2 * i, 0.395 + 0.25 + gap) for i, gap in enumerate((0.004, 0.001, -0.002, -0.006, 0.02))],
+}
+
+
+def set_pose(spec, qpos, x, z):
+  if spec.family == "3d":
+    qpos[0], qpos[2] = x, z
+  else:
+    qpos[0], qpos[1] = x, z
+
+
+def c_contacts(native, spec, x, z):
+  data = mujoco.MjData(native)
+  data.qpos[:] = native.qpos0
+  set_pose(spec, data.qpos, x, z)
+  mujoco.mj_forward(native, data)
+  return sorted(round(c.dist, 6) for c in data.contact[: data.ncon])
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_heightfield_contact_distance_matches_mujoco(name):
+  space = DesignSpace(name)
+  native = mujoco.MjModel.from_xml_string(export_mjcf(space, space.initial(1)))
+  poses = CASES[name]
+  m = mjw.put_model(native)
+  d = mjw.make_data(native, nworld=len(poses), nconmax=16, njmax=64)
+  install_contact_filter(m, wp.array(np.ones((len(poses), native.ngeom), np.int32), dtype=int))
+  qpos = wp.to_torch(d.qpos)
+  qpos[:] = torch.from_numpy(native.qpos0).float()
+  for w, (x, z) in enumerate(poses):
+    set_pose(space.spec, qpos[w], x, z)
+  mjw.forward(m, d)
+  n = int(wp.to_torch(d.nacon)[0])
+  world = wp.to_torch(d.contact.worldid)[:n]
+  dist = wp.to_torch(d.contact.dist)[:n]
+  kept = (wp.to_torch(d.contact.type)[:n] & 1) == 1
+  normal_z = wp.to_torch(d.contact.frame)[:n, 0, 2]
+  for w, (x, z) in enumerate(poses):
+    ours = dist[(world == w) & kept]
+    ref = c_contacts(native, space.spec, x, z)
+    if not ref:
+      assert ours.numel() == 0
+      continue
+    assert ours.numel() >= 1
+    # mujoco_warp keeps duplicates C merges (or the reverse); every kept distance is one of C's
+    for value in ours.tolist():
+      assert min(abs(value - r) for r in ref) < 2e-5, (w, ours.tolist(), ref)
+    assert (normal_z[(world == w) & kept].abs() > 0.9).all()
