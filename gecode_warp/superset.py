@@ -20,6 +20,7 @@ import warp as wp
 from .design import DesignSpace, DesignState, LimbAttributes
 from .geometry import BodyGeometry, body_geometry
 from .kernels.contact_filter import install_contact_filter
+from .kernels.design_commit import gather_rows, scatter_rows, select_pending
 from .scenes.mjcf import SceneDesign, scene_mjcf
 from .tasks import TaskSpec
 
@@ -161,14 +162,32 @@ class SupersetModel:
     self._main = {f: wp.to_torch(getattr(self.model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
     self._stage = {f: wp.to_torch(getattr(self._stage_model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
     self._actuated = self.actuator_of_slot >= 0
+    self._build_commit(mjm)
+
+  def _build_commit(self, mjm: mujoco.MjModel) -> None:
+    """Flat [rows, F] float views of every batched field and the commit loop's buffers."""
+    n, k, dev = self.num_worlds, self.staging_size, self.space.device
+
+    def flat(t: torch.Tensor) -> wp.array:
+      return wp.from_torch(t.reshape(t.shape[0], -1))
+
+    self._main_flat = {f: flat(self._main[f]) for f in DESIGN_FIELDS + DERIVED_FIELDS}
+    self._stage_flat = {f: flat(self._stage[f]) for f in DESIGN_FIELDS + DERIVED_FIELDS}
     # bodies outside the design tree (Pusher's cube) keep the compiler's constants: their rows do
     # not depend on the design, and mujoco_warp's set_const gives a slide-only body a nonzero
     # rotational invweight where MuJoCo gives 0
     robot = set(self.body_of_slot.tolist()) | {0}
-    self._static_bodies = torch.tensor(
-      [b for b in range(mjm.nbody) if b not in robot], dtype=torch.int64, device=space.device
-    )
-    self._static_invweight = self._main["body_invweight0"][0, self._static_bodies].clone()
+    cols = {f: torch.arange(self._main_flat[f].shape[1], dtype=torch.int32, device=dev) for f in DERIVED_FIELDS}
+    designed = torch.tensor([b in robot for b in range(mjm.nbody)], device=dev).repeat_interleave(2)
+    cols["body_invweight0"] = cols["body_invweight0"][designed]
+    self._derived_cols = {f: wp.from_torch(c) for f, c in cols.items()}
+    self._pending = torch.zeros(n, dtype=torch.int32, device=dev)
+    self._remaining = torch.zeros(1, dtype=torch.int32, device=dev)
+    self._stage_rows = torch.zeros(k, dtype=torch.int32, device=dev)
+    self._stage_valid = torch.zeros(k, dtype=torch.int32, device=dev)
+    self._wp_commit = {
+      name: wp.from_torch(getattr(self, f"_{name}")) for name in ("pending", "remaining", "stage_rows", "stage_valid")
+    }
 
   def view(self, field: str) -> torch.Tensor:
     """Zero-copy torch view of a batched model field (e.g. 'body_mass' -> [N, nbody])."""
@@ -180,15 +199,14 @@ class SupersetModel:
     Args:
       state: designs of all N worlds.
       worlds: [K'] int64 indices of the worlds to write (any count; no duplicates).
-      check: validate the designs and attributes first (a host sync; the env passes False).
+      check: validate the designs and attributes first (a host sync).
     """
     if check:
       self._check_worlds(worlds)
     sub = state.select(worlds)
-    attrs = self.space.decode(sub)
     if check:
       self.space.check_valid(sub)
-    self.write_attributes(sub.slot_active, attrs, worlds, check=check)
+    self.write_attributes(sub.slot_active, self.space.decode(sub), worlds, check=check)
 
   def write_attributes(
     self, active: torch.Tensor, attrs: LimbAttributes, worlds: torch.Tensor, *, check: bool = True
@@ -196,23 +214,52 @@ class SupersetModel:
     """Write designs given as active slots [K', S] and physical attributes into rows `worlds` [K']."""
     if check:
       self._check_attributes(active, attrs, worlds)
-    geom = body_geometry(self.space, active, attrs)
-    rows = self._design_rows(active, attrs, geom)
-    k = self.staging_size
-    for start in range(0, worlds.shape[0], k):
-      idx = worlds[start : start + k]
-      n = idx.shape[0]
-      for f, value in rows.items():
-        self._stage[f][:n] = value[start : start + n]
-      with wp.ScopedDevice(self.wp_device):
-        mjw.set_const(self._stage_model, self._stage_data)
-      self._stage["body_invweight0"][:n, self._static_bodies] = self._static_invweight
-      for f in DESIGN_FIELDS + DERIVED_FIELDS:
-        self._main[f][idx] = self._stage[f][:n]
-    geom_ids = self.geom_of_slot
-    mask = self.geom_active[worlds]
-    mask[:, geom_ids] = active.to(torch.int32)
-    self.geom_active[worlds] = mask
+    rows = self._design_rows(active, attrs, body_geometry(self.space, active, attrs))
+    for f, value in rows.items():
+      self._main[f][worlds] = value
+    self.geom_active[worlds[:, None], self.geom_of_slot] = active.to(torch.int32)
+    self._pending[worlds] = 1
+    self._run_commit()
+
+  def commit(self, state: DesignState, worlds: torch.Tensor) -> None:
+    """Write the designs of the worlds where `worlds` ([N] bool) is true; no host synchronisation.
+
+    Every tensor op has a size fixed by N; the constants are recomputed by a device-side loop over
+    staging batches of K worlds, so the cost follows the number of designs committed.
+    """
+    attrs = self.space.decode(state)
+    rows = self._design_rows(state.slot_active, attrs, body_geometry(self.space, state.slot_active, attrs))
+    for f, value in rows.items():
+      view = self._main[f]
+      view.copy_(torch.where(worlds.reshape((-1,) + (1,) * (view.dim() - 1)), value, view))
+    g = self.geom_of_slot
+    self.geom_active[:, g] = torch.where(worlds[:, None], state.slot_active.to(torch.int32), self.geom_active[:, g])
+    self._pending.copy_(worlds)
+    self._run_commit()
+
+  def _run_commit(self) -> None:
+    """Recompute the constants of every pending world, K at a time, on the device."""
+    self._remaining.copy_(self._pending.sum().reshape(1))
+    with wp.ScopedDevice(self.wp_device):
+      wp.capture_while(self._wp_commit["remaining"], self._commit_batch)
+
+  def _commit_batch(self) -> None:
+    c, k = self._wp_commit, self.staging_size
+    wp.launch(
+      select_pending, dim=1, inputs=[k, c["pending"]], outputs=[c["stage_rows"], c["stage_valid"], c["remaining"]]
+    )
+    for f in DESIGN_FIELDS:
+      src, dst = self._main_flat[f], self._stage_flat[f]
+      wp.launch(gather_rows, dim=(k, src.shape[1]), inputs=[src, c["stage_rows"], c["stage_valid"]], outputs=[dst])
+    mjw.set_const(self._stage_model, self._stage_data)
+    for f in DERIVED_FIELDS:
+      cols = self._derived_cols[f]
+      wp.launch(
+        scatter_rows,
+        dim=(k, cols.shape[0]),
+        inputs=[self._stage_flat[f], c["stage_rows"], c["stage_valid"], cols],
+        outputs=[self._main_flat[f]],
+      )
 
   def _design_rows(self, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry) -> dict[str, torch.Tensor]:
     """Values of every design field for the K' designs, in model layout (float32)."""

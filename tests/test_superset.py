@@ -298,3 +298,17 @@ def test_reference_masses_and_pusher_overlap():
   mujoco.mj_forward(native, data)
   cube = native.geom("cube_geom").id
   assert sum(cube in (c.geom[0], c.geom[1]) for c in data.contact[: data.ncon]) == 3
+
+
+def test_masked_commit_equals_indexed_write():
+  space, state = designs("walker-hard", 6, seed=2)
+  by_index, by_mask = SupersetModel(space, 6, staging_size=2), SupersetModel(space, 6, staging_size=2)
+  worlds = torch.tensor([0, 2, 3, 5])
+  by_index.write(state, worlds)
+  mask = torch.zeros(6, dtype=torch.bool)
+  mask[worlds] = True
+  by_mask.commit(state, mask)
+  for f in DESIGN_FIELDS + DERIVED_FIELDS:
+    torch.testing.assert_close(by_mask.view(f), by_index.view(f), rtol=0, atol=0)
+  assert torch.equal(by_mask.geom_active, by_index.geom_active)
+  assert int(by_mask._pending.sum()) == 0
