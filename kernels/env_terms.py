@@ -256,7 +256,7 @@ def height_from_rays(dist: wp.array2d[float], h_out: wp.array[float]):
   d = dist[w, 0]
   h = float(0.0)
   if d >= 0.0:
-    h = 10.0 - d
+    h = d - 10.0
     if h > -1.0e-6 and h < 0.0:
       h = 0.0
   h_out[w] = h

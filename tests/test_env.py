@@ -1,0 +1,248 @@
+"""The vectorised co-design env: golden observations, rewards, terminations, resets, parity."""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from gecode_warp import TASK_NAMES, DesignSpace, get_task
+from gecode_warp.env import CoDesignEnv, EnvActions
+from gecode_warp.export import export_mjcf
+
+
+def zeros(env, topology=None, attributes=None, control=None):
+  n, L = env.num_worlds, env.num_limbs
+  return EnvActions(
+    topology=torch.zeros(n, L, dtype=torch.int64) if topology is None else topology,
+    attributes=torch.zeros(n, L, 5) if attributes is None else attributes,
+    control=torch.zeros(n, L) if control is None else control,
+  )
+
+
+def to_control(env, actions=None):
+  """Run the 6 design steps (no-ops unless given); returns the first control observation."""
+  for _ in range(6):
+    obs, *_ = env.step(actions or zeros(env))
+  assert (obs.stage == 2).all()
+  return obs
+
+
+GOLDEN_ROOT = {
+  "crawler": [1, 0, 0, 0, 0.4, 1] + [0] * 12 + [0, 0, 0, 0],
+  "cheetah": [1, 0, 0, 0, 0, 1.25, 0, 0, 0, 0, -0.261980, 0, -0.128188, -0.128188],
+  "walker-hard": [1, 0, 0, 0, 0, 1.25, 0, 0, 0, 0, -0.261980, 0, -0.128188, -0.128188],
+}
+GOLDEN_LEG = {
+  "crawler": [0, 1, 0, 0] + [0] * 13 + [0.590334, 0.590334, -0.204539, 0.281966, -1],
+  "cheetah": [0, 1, 0, 0, 0, 0, 0, 0, 0, 0, -0.712867, -0.033522, -0.128188, -1],
+  "walker-hard": [0, 1, 0, 0, 0, 0, 0, 0, 0, 0, -0.712867, -0.033522, -0.128188, -1],
+}
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_ROOT))
+def test_golden_reset_observations(name):
+  env = CoDesignEnv(name, 2)
+  obs = env.reset()
+  torch.testing.assert_close(obs.limb_obs[:, 0], torch.tensor(GOLDEN_ROOT[name]).expand(2, -1), atol=1e-6, rtol=0)
+  torch.testing.assert_close(obs.limb_obs[:, 1], torch.tensor(GOLDEN_LEG[name]).expand(2, -1), atol=1e-6, rtol=0)
+  n0 = len(get_task(name).initial)
+  assert obs.limb_valid.sum(1).tolist() == [n0, n0]
+  assert obs.limb_index[0, :n0].tolist() == list(range(n0))
+  assert (obs.limb_obs[:, n0:] == 0).all() and (obs.stage == 0).all()
+  # topology-step observations show the 3D root at z = 0 (no lift) [6.4]
+  obs, *_ = env.step(zeros(env))
+  assert obs.limb_obs[0, 0, env.spec.max_depth].item() == (0.0 if env.spec.family == "3d" else 0.0)
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_observation_layout(name):
+  env = CoDesignEnv(name, 2)
+  obs = env.reset()
+  spec = env.spec
+  assert obs.limb_obs.shape == (2, spec.body_limit, spec.obs_dim) and obs.limb_obs.dtype == torch.float32
+  assert obs.limb_valid.dtype == torch.bool and obs.limb_index.dtype == torch.int64
+  assert obs.limb_depth.shape == (2, spec.body_limit) and obs.stage.shape == (2,)
+  assert obs.slot_active.shape == (2, spec.body_limit)
+  depth = obs.limb_obs[..., : spec.max_depth]
+  assert torch.equal(depth.argmax(-1)[obs.limb_valid], obs.limb_depth[obs.limb_valid])
+
+
+def test_design_episode_matches_design_functions_and_native_rollout():
+  env = CoDesignEnv("cheetah", 3, seed=4)
+  env.reset()
+  g = torch.Generator().manual_seed(0)
+  space = DesignSpace("cheetah")
+  state = space.initial(3)
+  for step in range(6):
+    topo = torch.randint(0, 3, (3, env.num_limbs), generator=g)
+    attrs = 0.5 * (2 * torch.rand(3, env.num_limbs, 5, generator=g) - 1)
+    if step < 5:
+      state = space.apply_topology(state, topo)
+    else:
+      state = space.apply_attributes(state, attrs)
+    obs, reward, *_, info = env.step(zeros(env, topology=topo, attributes=attrs))
+    assert (reward == 0).all()
+  assert info["design_committed"].all()
+  assert torch.equal(env.design.slot_active, state.slot_active)
+  torch.testing.assert_close(env.design.latent, state.latent.to(torch.float64), atol=1e-6, rtol=0)
+  # the committed body, from its noisy reset, follows its native model in CPU MuJoCo
+  sim = env.sim
+  natives = [mujoco.MjModel.from_xml_string(export_mjcf(space, state, w)) for w in range(3)]
+  datas = []
+  for w, native in enumerate(natives):
+    data = mujoco.MjData(native)
+    for j in range(native.njnt):
+      sj = sim.mjm.joint(native.joint(j).name).id
+      data.qpos[native.jnt_qposadr[j]] = env.qpos[w, sim.mjm.jnt_qposadr[sj]].item()
+      data.qvel[native.jnt_dofadr[j]] = env.qvel[w, sim.mjm.jnt_dofadr[sj]].item()
+    datas.append(data)
+  slot_of = {n: i for i, n in enumerate(space.tree.names)}
+  alive = torch.ones(3, dtype=torch.bool)
+  for _ in range(20):
+    control = 2 * torch.rand(3, env.num_limbs, generator=g) - 1
+    per_slot = space.rows_to_slots(env.design, control)
+    *_, info = env.step(zeros(env, control=control))
+    alive &= ~info["episode_done"]  # a finished world has been reset: compare the others
+    for w, (native, data) in enumerate(zip(natives, datas)):
+      if not alive[w]:
+        continue
+      for a in range(native.nu):
+        data.ctrl[a] = per_slot[w, slot_of[native.actuator(a).name[: -len("_joint")]]].item()
+      for _ in range(env.spec.frame_skip):
+        mujoco.mj_step(native, data)
+      for j in range(native.njnt):
+        sj = sim.mjm.joint(native.joint(j).name).id
+        assert abs(data.qpos[native.jnt_qposadr[j]] - env.qpos[w, sim.mjm.jnt_qposadr[sj]].item()) < 2e-4
+  assert alive.any()
+
+
+def test_reward_equals_formula_and_noise_reset():
+  env = CoDesignEnv("crawler", 3, seed=1)
+  env.reset()
+  obs = to_control(env)
+  active = env.design.slot_active
+  absent = env.sim.qpos_of_slot[~active[0] & (env.sim.qpos_of_slot >= 0)]
+  assert (env.qpos[0, absent] == 0).all() and env.qpos[:, 2].eq(0.4).all()
+  assert (env.qpos[:, 7:] - env._qpos0[7:]).abs().max() <= 0.1 + 1e-6
+  g = torch.Generator().manual_seed(2)
+  for _ in range(3):
+    control = 3 * torch.randn(3, env.num_limbs, generator=g)  # raw, partly outside [-1, 1]
+    x0 = env.qpos[:, 0].clone()
+    _, reward, terminated, *_ = env.step(zeros(env, control=control))
+    n = obs.limb_valid.sum(1)
+    cost = 1e-4 * torch.stack([(control[w, 1 : n[w]] ** 2).sum() / (n[w] - 1) for w in range(3)])
+    expected = (env.qpos[:, 0] - x0) / 0.04 - cost
+    torch.testing.assert_close(reward, expected, atol=1e-4, rtol=1e-5)
+    # the motors saw the clipped commands
+    assert env.ctrl.abs().max() <= 1.0
+
+
+def test_pusher_reward():
+  env = CoDesignEnv("pusher", 2, seed=3)
+  env.reset()
+  to_control(env)
+  cube = env._layout.cube_qpos
+  before = env.qpos[:, cube : cube + 2].clone()
+  _, reward, *_ = env.step(zeros(env))
+  after = env.qpos[:, cube : cube + 2]
+  root = env.qpos[:, :3]
+  gap = torch.linalg.norm(torch.cat([after, torch.zeros(2, 1)], 1) - root, dim=1)
+  expected = (after[:, 0] - before[:, 0]) / 0.04 - 0.1 * (after[:, 1] - before[:, 1]).abs() / 0.04 + 1 / (1 + gap)
+  torch.testing.assert_close(reward, expected, atol=1e-4, rtol=1e-5)
+  assert (reward > 0).all()  # the push-out of the overlapping cube earns reward with zero control
+
+
+def test_zero_control_cheetah_terminates_by_min_height():
+  env = CoDesignEnv("cheetah", 2, seed=5)
+  env.reset()
+  total = torch.zeros(2)
+  for step in range(1, 80):
+    _, reward, terminated, truncated, info = env.step(zeros(env))
+    total += reward
+    if info["episode_done"].any():
+      break
+  assert terminated.all() and not truncated.any()
+  assert 41 <= step - 6 <= 43
+  assert info["episode_length"].tolist() == [step, step]
+  assert (info["episode_return"].abs() < 0.5).all()
+  assert (info["final_obs"].stage == 2).all() and (info["final_obs"].limb_obs[:, 0, 5] < 0.7).all()
+  # auto-reset: a new design episode from the initial design
+  assert (env.stage == 0).all() and (env.episode_length == 0).all()
+  torch.testing.assert_close(
+    env.obs.limb_obs[:, 0], torch.tensor(GOLDEN_ROOT["cheetah"]).expand(2, -1), atol=1e-6, rtol=0
+  )
+
+
+def test_bounds_truncation_and_isolation():
+  env = CoDesignEnv("crawler", 4, seed=6)
+  env.reset()
+  to_control(env)
+  env.qpos[1, 2] = 2.5  # above the height bound
+  angle = math.radians(75.0)
+  env.qpos[2, 3:7] = torch.tensor([math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0])  # tilt 75 deg
+  env.qvel[1:3] = 0.0
+  env.control_steps[3] = env.spec.max_control_steps - 1
+  env.episode_length[3] = 1005
+  _, reward, terminated, truncated, info = env.step(zeros(env))
+  assert terminated.tolist() == [False, True, True, False]
+  assert truncated.tolist() == [False, False, False, True]
+  assert info["episode_length"][3].item() == 1006
+  assert env.stage.tolist() == [2, 0, 0, 0] and env.control_steps[0].item() == 1
+
+
+def test_non_finite_state_terminates_only_its_world():
+  env, twin = CoDesignEnv("walker-regular", 3, seed=7), CoDesignEnv("walker-regular", 3, seed=7)
+  for e in (env, twin):
+    e.reset()
+    to_control(e)
+  env.qvel[1, 0] = float("nan")
+  twin.qvel[1, 0] = 0.0
+  env.qpos[1] = twin.qpos[1]
+  _, reward, terminated, _, info = env.step(zeros(env))
+  _, reward_twin, *_ = twin.step(zeros(twin))
+  assert terminated.tolist() == [False, True, False] and reward[1].item() == 0.0
+  for w in (0, 2):
+    assert torch.equal(env.qpos[w], twin.qpos[w]) and reward[w] == reward_twin[w]
+  assert torch.isfinite(env.qpos).all() and env.stage[1].item() == 0
+
+
+def test_stepper_height_observation():
+  env = CoDesignEnv("stepper", 2, seed=8)
+  obs = env.reset()
+  assert obs.limb_obs[0, 0, 4].item() == pytest.approx(0.4)
+  obs = to_control(env)
+  # on the flat start the height above the terrain equals the absolute height
+  torch.testing.assert_close(obs.limb_obs[:, 0, 4], env.qpos[:, 2], atol=1e-5, rtol=0)
+
+
+def test_terraincrosser_starts_clear_of_the_ground():
+  env = CoDesignEnv("terraincrosser", 3, seed=9)
+  env.reset()
+  attrs = torch.zeros(3, env.num_limbs, 5)
+  attrs[:, 0, 1] = -1.0 - env.space.initial_latent[0, 1].item()  # torso offset z -> -0.5
+  attrs[:, 1, 1] = -1.0 - env.space.initial_latent[1, 1].item()  # leg offset z -> -0.5: the foot starts 0.3 deep
+  to_control(env, zeros(env, attributes=attrs))
+  sim = env.sim
+  import mujoco_warp as mjw
+  import warp as wp
+
+  mjw.kinematics(sim.model, sim.data)
+  mjw.collision(sim.model, sim.data)
+  nacon = int(wp.to_torch(sim.data.nacon)[0])
+  kept = (wp.to_torch(sim.data.contact.type)[:nacon] & 1) == 1
+  assert not kept.any()
+  lift = env.qpos[:, 1] - 1.25
+  assert (lift > 0.04).all() and torch.allclose(lift / 0.05, (lift / 0.05).round(), atol=0.2)
+
+
+def test_bad_actions_raise():
+  env = CoDesignEnv("cheetah", 2)
+  env.reset()
+  with pytest.raises(ValueError, match=r"actions.control must have shape \[2, 14\]"):
+    env.step(zeros(env, control=torch.zeros(2, 3)))
+  with pytest.raises(ValueError, match="integer"):
+    env.step(zeros(env, topology=torch.zeros(2, 14)))
+  with pytest.raises(TypeError):
+    env.step(EnvActions(topology=np.zeros((2, 14)), attributes=torch.zeros(2, 14, 5), control=torch.zeros(2, 14)))
