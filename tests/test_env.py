@@ -105,7 +105,7 @@ def test_design_episode_matches_design_functions_and_native_rollout():
     per_slot = space.rows_to_slots(env.design, control)
     *_, info = env.step(zeros(env, control=control))
     alive &= ~info["episode_done"]  # a finished world has been reset: compare the others
-    for w, (native, data) in enumerate(zip(natives, datas)):
+    for w, (native, data) in enumerate(zip(natives, datas, strict=True)):
       if not alive[w]:
         continue
       for a in range(native.nu):
@@ -157,15 +157,15 @@ def test_pusher_reward():
 def test_zero_control_cheetah_terminates_by_min_height():
   env = CoDesignEnv("cheetah", 2, seed=5)
   env.reset()
-  total = torch.zeros(2)
-  for step in range(1, 80):
+  steps = 0
+  while steps < 80:
     _, reward, terminated, truncated, info = env.step(zeros(env))
-    total += reward
+    steps += 1
     if info["episode_done"].any():
       break
   assert terminated.all() and not truncated.any()
-  assert 41 <= step - 6 <= 43
-  assert info["episode_length"].tolist() == [step, step]
+  assert 41 <= steps - 6 <= 43
+  assert info["episode_length"].tolist() == [steps, steps]
   assert (info["episode_return"].abs() < 0.5).all()
   assert (info["final_obs"].stage == 2).all() and (info["final_obs"].limb_obs[:, 0, 5] < 0.7).all()
   # auto-reset: a new design episode from the initial design
