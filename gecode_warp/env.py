@@ -35,10 +35,13 @@ import torch
 import warp as wp
 
 from .design import DesignSpace
+from .graphs import DeviceLoop
 from .kernels.env_terms import (
   RootLayout,
+  count_iteration,
   height_from_rays,
   height_ray_origins,
+  lift_touching,
   make_ground_contact_kernel,
   make_observation_kernel,
   make_reward_kernel,
@@ -225,6 +228,9 @@ class CoDesignEnv:
       self._lift_mask = torch.zeros(n, dtype=torch.int32, device=dev)
       self._lift_count = torch.zeros(1, dtype=torch.int32, device=dev)
       self._lift_iters = torch.zeros(1, dtype=torch.int32, device=dev)
+      for name in ("_touching", "_lift_mask", "_lift_count", "_lift_iters"):
+        self._wp[name] = wp.from_torch(getattr(self, name))
+      self._lift_loop = DeviceLoop(self._lift_count, self._lift_once)
 
   def _build_kernels(self) -> None:
     mjm = self.sim.mjm
@@ -383,29 +389,24 @@ class CoDesignEnv:
     """Raise z by lift_step while any ground contact exists, for `worlds` only (device-side loop)."""
     self._lift_mask.copy_(worlds)
     self._lift_iters.zero_()
-    self._ground_contacts()
-    with wp.ScopedDevice(self.sim.wp_device):
-      wp.capture_while(wp.from_torch(self._lift_count), self._lift_once)
-
-  def _ground_contacts(self) -> None:
-    m, d = self.sim.model, self.sim.data
-    self._touching.zero_()
-    self._lift_count.zero_()
-    with wp.ScopedDevice(self.sim.wp_device):
-      mjw.kinematics(m, d)
-      mjw.collision(m, d)
-      wp.launch(
-        self._ground_kernel,
-        dim=d.naconmax,
-        inputs=[d.nacon, d.contact.geom, d.contact.worldid, d.contact.type, wp.from_torch(self._lift_mask)],
-        outputs=[wp.from_torch(self._touching), wp.from_torch(self._lift_count)],
-      )
-    self._lift_iters += 1
-    self._lift_count.copy_(torch.where(self._lift_iters > _MAX_LIFTS, 0, self._lift_count))
+    self._lift_count.fill_(1)
+    self._lift_loop.run()
 
   def _lift_once(self) -> None:
-    self.qpos[:, 1] += self.spec.lift_step * self._touching.to(torch.float32)
-    self._ground_contacts()
+    """One loop body (Warp only): raise the touching worlds, then find who still touches."""
+    m, d, w = self.sim.model, self.sim.data, self._wp
+    wp.launch(lift_touching, dim=self.num_worlds, inputs=[w["_touching"], self.spec.lift_step], outputs=[d.qpos])
+    w["_touching"].zero_()
+    w["_lift_count"].zero_()
+    mjw.kinematics(m, d)
+    mjw.collision(m, d)
+    wp.launch(
+      self._ground_kernel,
+      dim=d.naconmax,
+      inputs=[d.nacon, d.contact.geom, d.contact.worldid, d.contact.type, w["_lift_mask"]],
+      outputs=[w["_touching"], w["_lift_count"]],
+    )
+    wp.launch(count_iteration, dim=1, inputs=[_MAX_LIFTS, w["_lift_iters"]], outputs=[w["_lift_count"]])
 
   def _physics(self) -> None:
     """frame_skip substeps of mujoco_warp for all worlds (a replayed CUDA graph on CUDA)."""

@@ -19,6 +19,7 @@ import warp as wp
 
 from .design import DesignSpace, DesignState, LimbAttributes
 from .geometry import BodyGeometry, body_geometry
+from .graphs import DeviceLoop
 from .kernels.contact_filter import install_contact_filter
 from .kernels.design_commit import gather_rows, scatter_rows, select_pending
 from .scenes.mjcf import SceneDesign, scene_mjcf
@@ -185,7 +186,7 @@ class SupersetModel:
     self._remaining = torch.zeros(1, dtype=torch.int32, device=dev)
     self._stage_rows = torch.zeros(k, dtype=torch.int32, device=dev)
     self._stage_valid = torch.zeros(k, dtype=torch.int32, device=dev)
-    self._commit_graph = None
+    self._commit_loop = DeviceLoop(self._remaining, self._commit_batch)
     self._wp_commit = {
       name: wp.from_torch(getattr(self, f"_{name}")) for name in ("pending", "remaining", "stage_rows", "stage_valid")
     }
@@ -239,30 +240,9 @@ class SupersetModel:
     self._run_commit()
 
   def _run_commit(self) -> None:
-    """Recompute the constants of every pending world, K at a time, on the device.
-
-    On CUDA, on a non-default torch stream (as the env runs), the loop is a captured CUDA graph
-    with a conditional while node: no host synchronisation. Elsewhere `wp.capture_while` runs
-    eagerly and reads the loop condition on the host.
-    """
+    """Recompute the constants of every pending world, K at a time, in a device-side loop."""
     self._remaining.copy_(self._pending.sum().reshape(1))
-    cond = self._wp_commit["remaining"]
-    if self.space.device.type != "cuda":
-      with wp.ScopedDevice(self.wp_device):
-        wp.capture_while(cond, self._commit_batch)
-      return
-    current = torch.cuda.current_stream(self.space.device)
-    with wp.ScopedDevice(self.wp_device), wp.ScopedStream(wp.stream_from_torch(current)):
-      if current == torch.cuda.default_stream(self.space.device):
-        wp.capture_while(cond, self._commit_batch)
-        return
-      if self._commit_graph is None:
-        self._commit_batch()  # loads every kernel before the capture; a no-op once nothing is pending
-        self._remaining.copy_(self._pending.sum().reshape(1))
-        with wp.ScopedCapture() as capture:
-          wp.capture_while(cond, self._commit_batch)
-        self._commit_graph = capture.graph
-      wp.capture_launch(self._commit_graph)
+    self._commit_loop.run()
 
   def _commit_batch(self) -> None:
     c, k = self._wp_commit, self.staging_size

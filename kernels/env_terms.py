@@ -294,3 +294,19 @@ def make_ground_contact_kernel(ground_geoms: tuple[int, ...]):
         wp.atomic_add(count_out, 0, 1)
 
   return ground_contacts
+
+
+@wp.kernel
+def lift_touching(touching: wp.array[int], lift: float, qpos_out: wp.array2d[float]):
+  """Raise the planar root (rootz, qpos column 1) of touching worlds by `lift`; launch dim N."""
+  w = wp.tid()
+  if touching[w] != 0:
+    qpos_out[w, 1] = qpos_out[w, 1] + lift
+
+
+@wp.kernel
+def count_iteration(max_iterations: int, iterations: wp.array[int], count_out: wp.array[int]):
+  """One thread: count a loop iteration and stop the loop (count_out[0] = 0) past the limit."""
+  iterations[0] = iterations[0] + 1
+  if iterations[0] > max_iterations:
+    count_out[0] = 0
