@@ -62,7 +62,7 @@ def random_actions(env: CoDesignEnv, gen: torch.Generator) -> EnvActions:
 
 def _init_worker(barrier) -> None:
   global _barrier
-  _barrier = barrier
+  _barrier = barrier  # the Pool's shared start barrier
 
 
 def cpu_worker(job: tuple) -> tuple[int, float]:
@@ -121,7 +121,6 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
   sync(cuda)
   env_ms = (time.perf_counter() - t0) * 1e3 / args.steps
   control_fraction = in_control.sum().item() / (num_worlds * args.steps)
-  finite = bool(torch.isfinite(env.qpos).all())
   log(f"env step {env_ms:.3f} ms, control fraction {control_fraction:.3f}")
   m, d, frame_skip = env.sim.model, env.sim.data, env.spec.frame_skip
   with wp.ScopedDevice(env.sim.wp_device):
@@ -159,7 +158,7 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
     frame_skip=frame_skip,
     warmup_steps=args.warmup,
     timed_steps=args.steps,
-    qpos_finite=finite,
+    qpos_finite=bool(torch.isfinite(env.qpos).all()),
   )
 
 
@@ -172,7 +171,7 @@ def markdown_table(rows: list[dict]) -> str:
     cells = [r["task"], str(r["num_worlds"]), r["device"], f"{r['env_step_ms']:.3f}"]
     cells += [f"{r['env_world_steps_per_s']:,.0f}", f"{r['control_fraction']:.3f}", f"{r['raw_physics_ms']:.3f}"]
     cells += [f"{r['env_over_raw']:.3f}", f"{r['cpu_mujoco_steps_per_s']:,.0f} ({r['cpu_processes']})"]
-    cells += [f"{r['gpu_over_cpu']:.2f}"]
+    cells.append(f"{r['gpu_over_cpu']:.2f}")
     lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines)
 
@@ -202,14 +201,8 @@ def main() -> None:
   if args.out is not None:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "env_throughput.md").write_text(table + "\n")
-    meta = dict(
-      argv=sys.argv,
-      torch=torch.__version__,
-      warp=wp.__version__,
-      mujoco=mujoco.__version__,
-      mujoco_warp=getattr(mjw, "__version__", "unknown"),
-      cpu_count=os.cpu_count(),
-    )
+    versions = dict(torch=torch.__version__, warp=wp.__version__, mujoco=mujoco.__version__)
+    meta = dict(argv=sys.argv, **versions, mujoco_warp=getattr(mjw, "__version__", "?"), cpu_count=os.cpu_count())
     (args.out / "env_throughput.json").write_text(json.dumps(dict(meta=meta, results=rows), indent=2) + "\n")
 
 

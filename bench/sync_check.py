@@ -1,0 +1,73 @@
+"""Proof that `CoDesignEnv.step` issues no host synchronisation (CUDA only).
+
+Warms the env up (compiles kernels, captures the physics, commit and lift graphs), then runs
+`--steps` env steps with random actions under `torch.cuda.set_sync_debug_mode("error")`, which
+raises on any synchronising torch call (`.item()`, `nonzero`, device-to-host copies, ...).
+
+    python bench/sync_check.py --tasks crawler walker-hard terraincrosser stepper --num-worlds 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import torch
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING
+
+from gecode_warp.env import CoDesignEnv, EnvActions  # noqa: E402
+
+
+def random_actions(env: CoDesignEnv, generator: torch.Generator) -> EnvActions:
+  n, L, dev = env.num_worlds, env.num_limbs, env.device
+  return EnvActions(
+    topology=torch.randint(0, 3, (n, L), device=dev, generator=generator),
+    attributes=0.3 * (2 * torch.rand(n, L, 5, device=dev, generator=generator) - 1),
+    control=2 * torch.rand(n, L, device=dev, generator=generator) - 1,
+  )
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
+  parser.add_argument("--num-worlds", type=int, default=4096)
+  parser.add_argument("--warmup", type=int, default=20)
+  parser.add_argument("--steps", type=int, default=300)
+  args = parser.parse_args()
+  if not torch.cuda.is_available():
+    sys.exit("sync_check needs CUDA")
+  rows = []
+  for task in args.tasks:
+    env = CoDesignEnv(task, args.num_worlds, device="cuda")
+    g = torch.Generator(device=env.device).manual_seed(0)
+    pool = [random_actions(env, g) for _ in range(8)]
+    env.reset()
+    for k in range(args.warmup):
+      env.step(pool[k % len(pool)])
+    torch.cuda.synchronize()
+    done = torch.zeros((), device=env.device)
+    status = "ok"
+    t0 = time.perf_counter()
+    try:
+      torch.cuda.set_sync_debug_mode("error")
+      for k in range(args.steps):
+        _, _, terminated, truncated, _ = env.step(pool[k % len(pool)])
+        done += (terminated | truncated).sum()
+    except RuntimeError as exc:
+      status = f"SYNC: {str(exc).splitlines()[0]}"
+    finally:
+      torch.cuda.set_sync_debug_mode("default")
+    torch.cuda.synchronize()
+    elapsed = time.perf_counter() - t0
+    rows.append((task, args.num_worlds, torch.cuda.get_device_name(), status, int(done.item()), elapsed))
+    print(f"{task}: {status}", file=sys.stderr, flush=True)
+  print("| task | worlds | device | sync check | episodes ended | seconds |\n|---|---|---|---|---|---|")
+  for task, n, dev, status, ended, sec in rows:
+    print(f"| {task} | {n} | {dev} | {status} | {ended} | {sec:.2f} |")
+
+
+if __name__ == "__main__":
+  main()
