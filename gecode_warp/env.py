@@ -83,6 +83,11 @@ class EnvObs:
   def clone(self) -> EnvObs:
     return EnvObs(**{k: v.clone() for k, v in self.__dict__.items()})
 
+  def copy_(self, other: EnvObs) -> None:
+    """Copy every tensor of `other` into this one, in place."""
+    for k, v in self.__dict__.items():
+      v.copy_(getattr(other, k))
+
 
 @dataclass
 class EnvActions:
@@ -193,6 +198,7 @@ class CoDesignEnv:
       slot_of_row=torch.zeros(n, L, dtype=torch.int64, device=dev),
       slot_active=self.design.slot_active,
     )
+    self.final_obs = self.obs.clone()
     self._wp = {
       name: wp.from_torch(getattr(self, name))
       for name in (
@@ -261,7 +267,8 @@ class CoDesignEnv:
       terminated: [N] bool, the episode ended by the task's termination rule or a non-finite state.
       truncated: [N] bool, the 1000th control step completed.
       info: dict with "episode_done" [N] bool, "episode_return" [N] float32 and "episode_length"
-        [N] int64 (valid where episode_done), "final_obs" (`EnvObs` before the auto-reset) and
+        [N] int64 (valid where episode_done), "final_obs" (`EnvObs` of every world before the
+        auto-reset; a buffer the env rewrites each step) and
         "design_committed" [N] bool (worlds whose attribute step committed a new body).
     """
     self._check_actions(actions)
@@ -338,11 +345,12 @@ class CoDesignEnv:
     self.episode_length += 1
     self._fresh32.zero_()
     self._observe()
+    self.final_obs.copy_(self.obs)
     info = {
       "episode_done": done,
       "episode_return": self.episode_return.clone(),
       "episode_length": self.episode_length.clone(),
-      "final_obs": self.obs.clone(),
+      "final_obs": self.final_obs,
       "design_committed": attribute,
     }
     self._reset_worlds(done)
