@@ -1,0 +1,1 @@
+"""PPO for co-design: BodyGen's credit assignment, normalisers and the update."""

@@ -1,0 +1,117 @@
+"""BodyGen's two kinds of credit assignment [12.4], batched over worlds on the device.
+
+* Control states (stage 2): GAE that bootstraps through truncation but not through termination:
+  delta_t = r_t + gamma V'_t (1 - term_t) - V_t,  A_t = delta_t + gamma lambda (1 - done_t) A_{t+1},
+  target V_t + A_t. `V'_t` is the value of the next state of the same world (the final observation
+  for a row that ended its episode, the state after the horizon for the last row).
+* Design states (stages 0, 1): target G_t, the undiscounted Monte-Carlo return of the rest of the
+  episode (its control return, plus GeCode's proximity bonus), advantage G_t - V_t. A GPU rollout
+  ends at its horizon while episodes run on, so `DesignReturns` keeps each world's design
+  transitions on the device until their episode ends, and hands them out in the epoch their
+  return becomes known.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def control_gae(
+  reward: torch.Tensor,
+  value: torch.Tensor,
+  next_value: torch.Tensor,
+  terminated: torch.Tensor,
+  done: torch.Tensor,
+  gamma: float,
+  lam: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+  """GAE advantages and value targets of a rollout (all tensors [T, N], rows in time order).
+
+  Args:
+    reward, value: r_t and V(s_t), float.
+    next_value: V'_t, float: V(s_{t+1}) of the same world, or V(final observation) where the
+      episode ended at t (scaled to return units by the caller).
+    terminated, done: bool; done = terminated | truncated.
+    gamma, lam: discount and GAE lambda.
+
+  Returns:
+    (advantage [T, N], target [T, N]). Rows of design states carry values too; callers use the
+    control rows only (a done row cuts the recursion, so design rows never leak into them).
+  """
+  not_term = (~terminated).to(value.dtype)
+  not_done = (~done).to(value.dtype)
+  delta = reward + gamma * next_value * not_term - value
+  advantage = torch.zeros_like(value)
+  running = torch.zeros_like(value[0])
+  for t in range(reward.shape[0] - 1, -1, -1):
+    running = delta[t] + gamma * lam * not_done[t] * running
+    advantage[t] = running
+  return advantage, value + advantage
+
+
+class DesignReturns:
+  """Design transitions of every world's running episode, held until the episode ends.
+
+  Each world holds up to `num_design_steps` transitions (topology steps then the attribute step)
+  of tensors named in `fields` ({name: (trailing shape, dtype)}). When its episode ends, its
+  transitions become *ready* with target G = the episode's return; `take_ready()` hands out the
+  ready transitions (a fixed-size batch with a validity mask, so nothing syncs with the host).
+
+  Args:
+    num_worlds: N.
+    num_design_steps: transitions per design stage (5 topology + 1 attribute).
+    fields: per-transition tensors to keep.
+    device: where everything lives.
+  """
+
+  def __init__(
+    self,
+    num_worlds: int,
+    num_design_steps: int,
+    fields: dict[str, tuple[tuple[int, ...], torch.dtype]],
+    device: torch.device | str,
+  ):
+    self.num_worlds, self.num_steps = num_worlds, num_design_steps
+    self.device = torch.device(device)
+    shape = (num_worlds, num_design_steps)
+    self.data = {
+      k: torch.zeros(shape + trailing, dtype=dtype, device=self.device) for k, (trailing, dtype) in fields.items()
+    }
+    self.filled = torch.zeros(shape, dtype=torch.bool, device=self.device)
+    self.ready = torch.zeros(shape, dtype=torch.bool, device=self.device)
+    self.target = torch.zeros(shape, dtype=torch.float32, device=self.device)
+
+  def record(self, step: torch.Tensor, worlds: torch.Tensor, values: dict[str, torch.Tensor]) -> None:
+    """Store transition number `step` ([N] int64, 0..num_design_steps-1) of `worlds` ([N] bool).
+
+    A world that starts a new design episode while its previous one is still ready but not yet
+    taken keeps the old transitions only until overwritten: call `take_ready` every epoch.
+    """
+    col = step.clamp(0, self.num_steps - 1)
+    onehot = torch.nn.functional.one_hot(col, self.num_steps).bool() & worlds[:, None]  # [N, S6]
+    for k, v in values.items():
+      buf = self.data[k]
+      mask = onehot.reshape(onehot.shape + (1,) * (buf.dim() - 2))
+      buf.copy_(torch.where(mask, v[:, None].to(buf.dtype), buf))
+    self.filled |= onehot
+    self.ready &= ~onehot
+
+  def finish(self, worlds: torch.Tensor, episode_return: torch.Tensor) -> None:
+    """Episodes of `worlds` ([N] bool) ended with `episode_return` [N]: their design transitions
+    become ready with that target."""
+    newly = self.filled & worlds[:, None]
+    self.target.copy_(torch.where(newly, episode_return[:, None].to(self.target.dtype), self.target))
+    self.ready |= newly
+    self.filled &= ~worlds[:, None]
+
+  def take_ready(self) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+    """All N * num_design_steps slots flattened: (data [M, ...], target [M], valid [M] bool).
+
+    `valid` marks the ready transitions, which are then released; others must be ignored
+    (weight 0) by the update.
+    """
+    valid = self.ready.flatten().clone()
+    out = {k: v.flatten(0, 1).clone() for k, v in self.data.items()}
+    target = self.target.flatten().clone()
+    self.ready.zero_()
+    return out, target, valid

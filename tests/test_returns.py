@@ -1,0 +1,49 @@
+"""Credit assignment against hand-worked sequences [12.4]."""
+
+import torch
+
+from gecode_warp.ppo.returns import DesignReturns, control_gae
+
+
+def test_gae_bootstraps_truncation_not_termination():
+  g, lam = 0.9, 0.5
+  # one world: control steps t=0,1 then terminated at t=1; t=2 control, truncated at t=2
+  reward = torch.tensor([[1.0], [2.0], [3.0]])
+  value = torch.tensor([[0.5], [0.25], [1.0]])
+  next_value = torch.tensor([[0.25], [7.0], [4.0]])  # V(s1); V(final) of the terminated; V(final) of the truncated
+  terminated = torch.tensor([[False], [True], [False]])
+  done = torch.tensor([[False], [True], [True]])
+  adv, target = control_gae(reward, value, next_value, terminated, done, g, lam)
+  d2 = 3.0 + g * 4.0 - 1.0  # truncation bootstraps
+  d1 = 2.0 - 0.25  # termination does not
+  d0 = 1.0 + g * 0.25 - 0.5
+  expected = torch.tensor([[d0 + g * lam * d1], [d1], [d2]])
+  torch.testing.assert_close(adv, expected)
+  torch.testing.assert_close(target, value + expected)
+
+
+def test_gae_crosses_the_rollout_boundary_with_the_next_value():
+  reward = torch.ones(2, 1)
+  value = torch.zeros(2, 1)
+  next_value = torch.tensor([[0.0], [10.0]])  # the last row bootstraps on the state after the horizon
+  never = torch.zeros(2, 1, dtype=torch.bool)
+  adv, _ = control_gae(reward, value, next_value, never, never, 0.5, 1.0)
+  torch.testing.assert_close(adv, torch.tensor([[1.0 + 0.5 * 6.0], [6.0]]))
+
+
+def test_design_states_wait_for_their_episode_return():
+  buf = DesignReturns(2, 6, {"x": ((), torch.float32)}, "cpu")
+  both = torch.ones(2, dtype=torch.bool)
+  for step in range(6):  # world 0 and 1 run their design stages together
+    buf.record(torch.full((2,), step), both, {"x": torch.tensor([float(step), 10.0 + step])})
+  data, target, valid = buf.take_ready()
+  assert not valid.any()  # no episode has ended: nothing to train yet
+  buf.finish(torch.tensor([False, True]), torch.tensor([0.0, 42.0]))  # world 1 ended, in a later rollout
+  data, target, valid = buf.take_ready()
+  assert valid.tolist() == [False] * 6 + [True] * 6
+  assert target[valid].tolist() == [42.0] * 6
+  assert data["x"][valid].tolist() == [10.0, 11.0, 12.0, 13.0, 14.0, 15.0]
+  assert not buf.take_ready()[2].any()  # handed out once
+  buf.finish(torch.tensor([True, False]), torch.tensor([-3.0, 0.0]))
+  _, target, valid = buf.take_ready()
+  assert valid.tolist() == [True] * 6 + [False] * 6 and target[:6].tolist() == [-3.0] * 6
