@@ -1,0 +1,30 @@
+"""Normalisers: running moments against numpy, masking, identity before the first update."""
+
+import numpy as np
+import torch
+
+from gecode_warp.ppo.normalizer import ObservationNorm, ReturnScale
+
+
+def test_running_moments_match_numpy_over_batches_and_ignore_masked_rows():
+  norm = ObservationNorm(3)
+  x = torch.randn(50, 3) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([0.0, 3.0, -2.0])
+  assert torch.equal(norm(x), x)  # identity until the first update
+  keep = torch.rand(50) > 0.3
+  garbage = torch.where(keep[:, None], x, 1e6)
+  norm.update(garbage[:20], keep[:20])
+  norm.update(garbage[20:], keep[20:])
+  ref = x[keep].double().numpy()
+  np.testing.assert_allclose(norm.mean.numpy(), ref.mean(0), rtol=1e-10, atol=1e-10)
+  np.testing.assert_allclose(norm.var.numpy(), ref.var(0), rtol=1e-10)
+  expected = ((x[:5].double().numpy() - ref.mean(0)) / (ref.std(0) + 1e-8)).clip(-10, 10)
+  np.testing.assert_allclose(norm(x[:5]).numpy(), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_return_scale_divides_by_std_only():
+  scale = ReturnScale()
+  g = torch.tensor([1.0, 2.0, 3.0, 10.0])
+  scale.update(g)
+  std = np.std(g.numpy())
+  torch.testing.assert_close(scale.scale(g), g / (std + 1e-8))
+  torch.testing.assert_close(scale.unscale(scale.scale(g)), g)
