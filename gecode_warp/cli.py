@@ -1,0 +1,62 @@
+"""An argparse CLI generated from (nested) config dataclasses: one flag per field.
+
+A nested dataclass field `ppo` of `TrainConfig` gives flags `--ppo.clip` etc.; every flag's help
+text is the field's `help` metadata and its default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from typing import Any, Literal
+
+
+def _base_type(tp):
+  """(python type for argparse, choices) of a field annotation."""
+  origin = typing.get_origin(tp)
+  if origin in (typing.Union, types.UnionType):
+    args = [a for a in typing.get_args(tp) if a is not type(None)]
+    return _base_type(args[0])
+  if origin is Literal:
+    choices = typing.get_args(tp)
+    return type(choices[0]), choices
+  return tp, None
+
+
+def _add_fields(parser: argparse.ArgumentParser, cls, prefix: str) -> None:
+  hints = typing.get_type_hints(cls)
+  for f in dataclasses.fields(cls):
+    tp = hints[f.name]
+    if dataclasses.is_dataclass(tp):
+      _add_fields(parser, tp, f"{prefix}{f.name}.")
+      continue
+    base, choices = _base_type(tp)
+    default = f.default if f.default is not dataclasses.MISSING else None
+    flag = "--" + (prefix + f.name).replace("_", "-")
+    help_text = f"{f.metadata.get('help', '')} (default: {default})"
+    if base is bool:
+      parser.add_argument(
+        flag, dest=prefix + f.name, action=argparse.BooleanOptionalAction, default=default, help=help_text
+      )
+    else:
+      parser.add_argument(flag, dest=prefix + f.name, type=base, choices=choices, default=default, help=help_text)
+
+
+def _build(cls, values: dict[str, Any], prefix: str):
+  hints = typing.get_type_hints(cls)
+  kwargs = {}
+  for f in dataclasses.fields(cls):
+    if dataclasses.is_dataclass(hints[f.name]):
+      kwargs[f.name] = _build(hints[f.name], values, f"{prefix}{f.name}.")
+    else:
+      kwargs[f.name] = values[prefix + f.name]
+  return cls(**kwargs)
+
+
+def parse_config(cls, argv: list[str] | None = None, description: str | None = None):
+  """Parse `argv` into an instance of the dataclass `cls`."""
+  parser = argparse.ArgumentParser(description=description or cls.__doc__)
+  _add_fields(parser, cls, "")
+  return _build(cls, vars(parser.parse_args(argv)), "")

@@ -1,0 +1,47 @@
+"""Typed configuration of a training run; every field is a CLI flag (`gecode_warp.cli`).
+
+Defaults are BodyGen's recipe [12.1] and the paper's hyper-parameter table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+def _help(text: str, **kw):
+  return field(metadata={"help": text}, **kw)
+
+
+@dataclass(kw_only=True)
+class PPOConfig:
+  """PPO exactly as BodyGen's recipe [12.1-12.5]."""
+
+  gamma: float = _help("discount of the control-stage GAE", default=0.995)
+  gae_lambda: float = _help("GAE lambda", default=0.95)
+  clip: float = _help("PPO ratio clip epsilon", default=0.2)
+  policy_lr: float = _help("Adam learning rate of the policy", default=5e-5)
+  value_lr: float = _help("Adam learning rate of the critic", default=3e-4)
+  grad_clip: float = _help("global gradient-norm clip, applied to actor and critic separately", default=40.0)
+  passes: int = _help("passes (PPO epochs) over each batch", default=10)
+  minibatch: int = _help("minibatch size; each pass is shuffled, then ordered by stage", default=2048)
+  batch: int = _help("transitions per epoch (num_worlds x horizon; the horizon is derived)", default=50_000)
+
+
+@dataclass(kw_only=True)
+class TrainConfig:
+  """One co-design training run."""
+
+  task: str = _help("task name (crawler, stepper, ..., walker-hard)", default="crawler")
+  algo: Literal["bodygen"] = _help("learning algorithm", default="bodygen")
+  num_worlds: int | None = _help("parallel worlds (default: 4096 on CUDA, 16 on CPU)", default=None)
+  device: str | None = _help("torch device (default: cuda if available, else cpu)", default=None)
+  seed: int = _help("random seed", default=0)
+  interactions: int = _help("total environment transitions to train for", default=50_000_000)
+  run_dir: str = _help("directory of this run (config, checkpoints, TensorBoard events)", default="runs/default")
+  log_every: int = _help("epochs between log lines (and host transfers of logging scalars)", default=1)
+  checkpoint_every: int = _help("epochs between checkpoints", default=10)
+  resume: str | None = _help("continue the run in this directory from its last checkpoint", default=None)
+  eval: str | None = _help("evaluate this checkpoint deterministically instead of training", default=None)
+  eval_episodes: int = _help("episodes per deterministic evaluation", default=64)
+  ppo: PPOConfig = field(default_factory=PPOConfig)
