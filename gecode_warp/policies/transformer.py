@@ -1,0 +1,87 @@
+"""`LimbTransformer`: BodyGen's MoSAT stack with TopoPE [12.2], used by every policy and critic stage.
+
+Tokens are the limbs of one robot (rows in creation order, padded to L). Attention is dense over a robot's valid limbs
+(no tree mask); topology enters only through the learned path-index embedding, so apart from it the stack is
+permutation-equivariant over rows. Padded rows never reach a valid row: they are masked out as keys, and their own
+outputs are zeroed, so they also receive no gradient.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class _Block(nn.Module):
+  """One pre-LN block: x + Attn(LN(x)), then x + MLP(LN(x)).
+
+  Attention is single-head with bias-carrying Q, K, V maps (one fused Linear), scale 1/sqrt(width), no output
+  projection and no dropout.
+  """
+
+  def __init__(self, width: int, mlp: int):
+    super().__init__()
+    self.attn_norm = nn.LayerNorm(width)
+    self.qkv = nn.Linear(width, 3 * width)
+    self.mlp_norm = nn.LayerNorm(width)
+    self.mlp = nn.Sequential(nn.Linear(width, mlp), nn.SiLU(), nn.Linear(mlp, width))
+    self.scale = width**-0.5
+
+  def forward(self, x: torch.Tensor, key_padding: torch.Tensor) -> torch.Tensor:
+    """x: [B, L, W]; key_padding: [B, L] bool, True on padded rows. Returns [B, L, W].
+
+    Padded keys get the dtype's lowest finite score rather than -inf, so their weight is exactly 0 next to any valid
+    key and a row with no valid key at all gets finite (uniform) weights instead of NaN.
+    """
+    q, k, v = self.qkv(self.attn_norm(x)).chunk(3, dim=-1)
+    scores = (q @ k.transpose(-1, -2)) * self.scale  # [B, L, L]
+    scores = scores.masked_fill(key_padding[:, None, :], torch.finfo(scores.dtype).min)
+    x = x + scores.softmax(dim=-1) @ v
+    return x + self.mlp(self.mlp_norm(x))
+
+
+class LimbTransformer(nn.Module):
+  """Input projection + path-index embedding, then `depth` pre-LN blocks; no final LN.
+
+  Args:
+    d_in: width of the per-limb input rows.
+    width: token width W.
+    depth: number of blocks.
+    mlp: hidden width of each block's MLP.
+    num_index: rows of the path-index embedding table (path indices must be < this) [4.5].
+    cond_dim: width of an optional per-limb condition concatenated to the input rows (0: none).
+  """
+
+  def __init__(
+    self, d_in: int, width: int = 64, depth: int = 3, mlp: int = 256, num_index: int = 256, cond_dim: int = 0
+  ):
+    super().__init__()
+    self.width = width
+    self.cond_dim = cond_dim
+    self.input = nn.Linear(d_in + cond_dim, width)
+    self.index_embedding = nn.Embedding(num_index, width)
+    self.blocks = nn.ModuleList(_Block(width, mlp) for _ in range(depth))
+
+  def forward(
+    self, x: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, cond: torch.Tensor | None = None
+  ) -> torch.Tensor:
+    """Per-limb features.
+
+    Args:
+      x: [B, L, d_in] float rows.
+      index: [B, L] int64 path index, in [0, num_index).
+      valid: [B, L] bool, the row holds a limb.
+      cond: [B, L, cond_dim] float condition, given exactly when cond_dim > 0.
+
+    Returns:
+      [B, L, W] features, 0 on padded rows.
+    """
+    if (cond is None) != (self.cond_dim == 0):
+      raise ValueError(f"cond must be given exactly when cond_dim > 0 (cond_dim={self.cond_dim})")
+    if cond is not None:
+      x = torch.cat([x, cond], dim=-1)
+    h = self.input(x) + self.index_embedding(index)
+    padding = ~valid
+    for block in self.blocks:
+      h = block(h, padding)
+    return h.masked_fill(padding[..., None], 0.0)

@@ -1,0 +1,207 @@
+"""MoSAT stack and BodyGen networks [12.2]: shapes, padding, equivariance, log-probabilities, sampling, sizes."""
+
+import pytest
+import torch
+from torch.distributions import Categorical, Normal
+
+from gecode_warp import get_task
+from gecode_warp.env import EnvActions
+from gecode_warp.policies import BodyGenCritic, BodyGenPolicy, LimbTransformer
+
+CRAWLER = get_task("crawler")
+B, L = 6, 7
+
+
+def batch(d=CRAWLER.obs_dim, b=B, n=L, seed=0):
+  """Random float64 rows, path indices (0 on padding), validity (root always valid) and stages 0, 1, 2, 0, ..."""
+  g = torch.Generator().manual_seed(seed)
+  counts = torch.randint(1, n + 1, (b,), generator=g)
+  counts[0] = n
+  valid = torch.arange(n) < counts[:, None]
+  obs = torch.randn(b, n, d, generator=g, dtype=torch.float64)
+  index = torch.randint(1, 256, (b, n), generator=g)
+  index[:, 0] = 0
+  return obs, torch.where(valid, index, 0), valid, torch.arange(b) % 3
+
+
+def perturb_padding(obs, index, valid, seed=1):
+  g = torch.Generator().manual_seed(seed)
+  pad = ~valid
+  obs = torch.where(pad[..., None], 100.0 * torch.randn(obs.shape, generator=g, dtype=obs.dtype), obs)
+  return obs, torch.where(pad, torch.randint(0, 256, index.shape, generator=g), index)
+
+
+def permute_rows(perm, *tensors):
+  return [t[:, perm] for t in tensors]
+
+
+def nets(seed=0):
+  torch.manual_seed(seed)
+  return BodyGenPolicy(CRAWLER).double(), BodyGenCritic(CRAWLER).double()
+
+
+def test_transformer_shapes_and_condition():
+  obs, index, valid, _ = batch(d=9)
+  net = LimbTransformer(9).double()
+  out = net(obs, index, valid)
+  assert out.shape == (B, L, 64) and out.dtype == torch.float64
+  assert torch.all(out[~valid] == 0) and torch.all(out[valid].abs().sum(-1) > 0)
+  cond = torch.randn(B, L, 4, dtype=torch.float64)
+  conditioned = LimbTransformer(9, cond_dim=4).double()
+  assert conditioned.input.in_features == 13
+  assert conditioned(obs, index, valid, cond).shape == (B, L, 64)
+  with pytest.raises(ValueError, match="cond_dim"):
+    conditioned(obs, index, valid)
+  with pytest.raises(ValueError, match="cond_dim"):
+    net(obs, index, valid, cond)
+
+
+def test_transformer_fully_padded_row_is_finite():
+  obs, index, valid, _ = batch(d=9)
+  valid[1] = False
+  out = LimbTransformer(9).double()(obs, index, valid)
+  assert torch.isfinite(out).all() and torch.all(out[1] == 0)
+
+
+def test_padding_does_not_reach_valid_rows():
+  obs, index, valid, stage = batch()
+  net = LimbTransformer(CRAWLER.obs_dim).double()
+  obs2, index2 = perturb_padding(obs, index, valid)
+  torch.testing.assert_close(net(obs2, index2, valid)[valid], net(obs, index, valid)[valid])
+  x = obs2.clone().requires_grad_()
+  net(x, index2, valid).square().sum().backward()
+  assert torch.all(x.grad[~valid] == 0) and torch.all(x.grad[valid].abs().sum(-1) > 0)
+
+  policy, critic = nets()
+  actions, log_prob = policy.sample(obs, index, valid, stage)
+  torch.testing.assert_close(policy.log_prob(obs2, index2, valid, stage, actions), log_prob)
+  torch.testing.assert_close(policy.entropy(obs2, index2, valid, stage), policy.entropy(obs, index, valid, stage))
+  torch.testing.assert_close(critic(obs2, index2, valid, stage), critic(obs, index, valid, stage))
+  x = obs2.clone().requires_grad_()
+  (policy.log_prob(x, index2, valid, stage, actions).sum() + critic(x, index2, valid, stage).sum()).backward()
+  assert torch.all(x.grad[~valid] == 0)
+
+
+def test_permutation_equivariance_over_non_root_rows():
+  obs, index, valid, stage = batch()
+  valid[:] = True
+  perm = torch.cat(
+    [torch.zeros(1, dtype=torch.int64), 1 + torch.randperm(L - 1, generator=torch.Generator().manual_seed(3))]
+  )
+  pobs, pindex = permute_rows(perm, obs, index)
+  net = LimbTransformer(CRAWLER.obs_dim).double()
+  torch.testing.assert_close(net(pobs, pindex, valid), net(obs, index, valid)[:, perm])
+
+  policy, critic = nets()
+  actions, log_prob = policy.sample(obs, index, valid, stage)
+  pactions = EnvActions(*permute_rows(perm, actions.topology, actions.attributes, actions.control))
+  torch.testing.assert_close(policy.log_prob(pobs, pindex, valid, stage, pactions), log_prob)
+  torch.testing.assert_close(critic(pobs, pindex, valid, stage), critic(obs, index, valid, stage))
+
+
+def test_log_prob_and_entropy_by_hand():
+  obs, index, valid, _ = batch(b=3, n=3, seed=4)
+  valid = torch.tensor([[True, True, False], [True, False, False], [True, True, True]])
+  stage = torch.tensor([0, 1, 2])
+  policy, _ = nets()
+  actions = EnvActions(
+    topology=torch.tensor([[2, 1, 0], [0, 0, 0], [0, 0, 0]]),
+    attributes=torch.randn(3, 3, 5, dtype=torch.float64),
+    control=torch.randn(3, 3, dtype=torch.float64),
+  )
+  design = policy.design_rows(obs)
+  logits = policy.topology_head(policy.topology(design, index, valid))[0, :2]
+  attr_mean = policy.attribute_head(policy.attribute(design, index, valid))[1, :1]
+  ctrl_mean = policy.control_head(policy.control(obs, index, valid))[2, :, 0]
+  topo = Categorical(logits=logits)
+  attr = Normal(attr_mean, policy.attribute_log_std.exp())
+  ctrl = Normal(ctrl_mean, policy.control_log_std.exp())
+  expected_lp = torch.stack(
+    [
+      topo.log_prob(actions.topology[0, :2]).sum(),
+      attr.log_prob(actions.attributes[1, :1]).sum(),
+      ctrl.log_prob(actions.control[2]).sum(),
+    ]
+  )
+  expected_h = torch.stack([topo.entropy().sum(), attr.entropy().sum(), ctrl.entropy().sum()])
+  torch.testing.assert_close(policy.log_prob(obs, index, valid, stage, actions), expected_lp)
+  torch.testing.assert_close(policy.entropy(obs, index, valid, stage), expected_h)
+
+
+def test_deterministic_sampling_is_mode():
+  obs, index, valid, stage = batch()
+  policy, _ = nets()
+  actions, log_prob = policy.sample(obs, index, valid, stage, deterministic=True)
+  design = policy.design_rows(obs)
+  argmax = policy.topology_head(policy.topology(design, index, valid)).argmax(-1)
+  attr_mean = policy.attribute_head(policy.attribute(design, index, valid))
+  ctrl_mean = policy.control_head(policy.control(obs, index, valid))[..., 0]
+  for s, expected, got in (
+    (0, argmax, actions.topology),
+    (1, attr_mean, actions.attributes),
+    (2, ctrl_mean, actions.control),
+  ):
+    own = (stage == s)[:, None] & valid
+    torch.testing.assert_close(got[own], expected[own])
+    assert torch.all(got[~own] == 0)
+  torch.testing.assert_close(policy.log_prob(obs, index, valid, stage, actions), log_prob)
+  assert actions.topology.dtype == torch.int64 and actions.attributes.shape == (B, L, 5) and log_prob.shape == (B,)
+
+
+def test_sample_all_stages_matches_per_stage_evaluation():
+  obs, index, valid, stage = batch()
+  policy, _ = nets()
+  batched, batched_lp = policy.sample_all_stages(obs, index, valid, stage, deterministic=True)
+  per_stage, per_stage_lp = policy.sample(obs, index, valid, stage, deterministic=True)
+  for name in ("topology", "attributes", "control"):
+    torch.testing.assert_close(getattr(batched, name), getattr(per_stage, name))
+  torch.testing.assert_close(batched_lp, per_stage_lp)
+  for method in (policy.sample, policy.sample_all_stages):
+    actions, log_prob = method(obs, index, valid, stage)
+    torch.testing.assert_close(policy.log_prob(obs, index, valid, stage, actions), log_prob)
+    for s, part in enumerate((actions.topology, actions.attributes, actions.control)):
+      own = (stage == s)[:, None] & valid
+      assert torch.all(part[~own] == 0)
+      assert s == 0 or torch.all(part[own] != 0)
+
+
+def test_topology_sampling_frequencies():
+  obs, index, valid, _ = batch(b=1, seed=5)
+  policy, _ = nets()
+  policy.topology_head.bias.data = torch.tensor([1.0, 0.0, -1.0], dtype=torch.float64)
+  k = 4000
+  rep = [t.expand(k, *t.shape[1:]) for t in (obs, index, valid)]
+  actions, _ = policy.sample_all_stages(*rep, torch.zeros(k, dtype=torch.int64))
+  probs = policy.distribution(0, obs, index, valid).probs[0, valid[0]]
+  freq = torch.nn.functional.one_hot(actions.topology[:, valid[0]], 3).double().mean(0)
+  torch.testing.assert_close(freq, probs, atol=0.03, rtol=0)
+
+
+def test_critic_selects_stage_network_at_root():
+  obs, index, valid, stage = batch()
+  _, critic = nets()
+  value = critic(obs, index, valid, stage)
+  assert value.shape == (B,) and value.dtype == torch.float64
+  per_stage = torch.stack([critic.stage_value(s, obs, index, valid) for s in range(3)], -1)
+  torch.testing.assert_close(value, per_stage[torch.arange(B), stage])
+  changed = obs.clone()
+  changed[:, 1:] += 1.0
+  assert not torch.allclose(critic(changed, index, valid, stage), value)
+
+
+def test_initialisation():
+  policy = BodyGenPolicy(CRAWLER)
+  assert torch.all(policy.attribute_log_std == -2.3) and torch.all(policy.control_log_std == -0.5)
+  assert torch.all(policy.attribute_head.bias == 0) and torch.all(policy.control_head.bias == 0)
+  assert policy.attribute_head.weight.abs().max() <= 0.1 / 8 and policy.control_head.weight.abs().max() <= 0.1 / 8
+  assert BodyGenPolicy(get_task("cheetah")).control_log_std.item() == 0.0
+  assert policy.topology.input.in_features == 9 and policy.control.input.in_features == 22
+
+
+def count(module):
+  return sum(p.numel() for p in module.parameters())
+
+
+def test_parameter_counts():
+  assert count(BodyGenPolicy(CRAWLER)) == pytest.approx(0.465e6, rel=0.01)
+  assert count(BodyGenCritic(CRAWLER)) == pytest.approx(0.961e6, rel=0.01)
