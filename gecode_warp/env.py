@@ -357,6 +357,48 @@ class CoDesignEnv:
     self._observe()
     return self.obs, reward, terminated, truncated, info
 
+  def _state_tensors(self) -> dict[str, torch.Tensor]:
+    """The live tensors that make up the env's state (physics, designs, counters)."""
+    d = self.design
+    return {
+      "qpos": self.qpos,
+      "qvel": self.qvel,
+      "qacc_warmstart": wp.to_torch(self.sim.data.qacc_warmstart),
+      "stage": self.stage,
+      "topology_steps": self.topology_steps,
+      "control_steps": self.control_steps,
+      "episode_return": self.episode_return,
+      "episode_length": self.episode_length,
+      "fresh": self._fresh32,
+      "h_ground": self._h_ground,
+      "slot_active": d.slot_active,
+      "latent": d.latent,
+      "birth": d.birth,
+      "next_birth": d.next_birth,
+    }
+
+  def state_dict(self) -> dict[str, torch.Tensor]:
+    """Everything a resumed run needs to continue this env exactly (copies)."""
+    out = {k: v.clone() for k, v in self._state_tensors().items()}
+    out["generator"] = self._generator.get_state()
+    return out
+
+  def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+    """Restore `state_dict()`: designs are re-committed to the model and observations recomputed."""
+    targets = self._state_tensors()
+    missing = sorted(set(targets) - set(state))
+    if missing:
+      raise KeyError(f"env state lacks {missing}")
+    for k, t in targets.items():
+      if state[k].shape != t.shape:
+        raise ValueError(f"env state {k!r} has shape {list(state[k].shape)}, this env needs {list(t.shape)}")
+    with self._on_stream():
+      for k, t in targets.items():
+        t.copy_(state[k])
+      self._generator.set_state(state["generator"])
+      self.sim.commit(self.design, torch.ones(self.num_worlds, dtype=torch.bool, device=self.device))
+      self._observe()
+
   # -------------------------------------------------------------------------------- internals
   def _assign_design(self, state) -> None:
     d = self.design

@@ -202,8 +202,16 @@ class SupersetModel:
     the gear latent (1); rows of absent slots are 0 (the presence mask is `state.slot_active`).
     """
     b, g = self.body_of_slot, self.geom_of_slot
-    vec = torch.cat([self._main["body_pos"][:, b], self._main["body_iquat"][:, b], self._main["body_ipos"][:, b],
-                     self._main["geom_size"][:, g, :1], state.latent[..., 2:3].float()], -1)
+    vec = torch.cat(
+      [
+        self._main["body_pos"][:, b],
+        self._main["body_iquat"][:, b],
+        self._main["body_ipos"][:, b],
+        self._main["geom_size"][:, g, :1],
+        state.latent[..., 2:3].float(),
+      ],
+      -1,
+    )
     return torch.where(state.slot_active[..., None], vec, 0.0)
 
   def write(self, state: DesignState, worlds: torch.Tensor, *, check: bool = True) -> None:

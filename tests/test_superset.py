@@ -325,4 +325,6 @@ def test_morphology_vector():
   for s in torch.nonzero(state.slot_active[1]).flatten().tolist():
     body = native.body(space.tree.names[s]).id
     np.testing.assert_allclose(vec[1, s, :3].numpy(), native.body_pos[body], atol=1e-6)
-    np.testing.assert_allclose(vec[1, s, 10].item(), native.geom_size[native.geom(f"{space.tree.names[s]}_geom").id, 0], rtol=1e-6)
+    np.testing.assert_allclose(
+      vec[1, s, 10].item(), native.geom_size[native.geom(f"{space.tree.names[s]}_geom").id, 0], rtol=1e-6
+    )

@@ -111,6 +111,14 @@ class BodyGenPolicy(nn.Module):
       if rows.numel():
         yield s, rows, self.distribution(s, obs_rows[rows], index[rows], valid[rows])
 
+  def stage_log_prob(
+    self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, action: torch.Tensor
+  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """([B] log-probability, [B] entropy) of states that are all in `stage`, for their stage action part
+    (topology [B, L], attributes [B, L, 5] or control [B, L]); no host sync."""
+    dist = self.distribution(stage, obs_rows, index, valid)
+    return _valid_sum(dist.log_prob(action), valid), _valid_sum(dist.entropy(), valid)
+
   def log_prob(
     self, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, stage: torch.Tensor, actions: EnvActions
   ) -> torch.Tensor:

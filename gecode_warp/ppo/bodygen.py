@@ -1,0 +1,286 @@
+"""BodyGen's co-design PPO on the vectorised env: rollout storage, credit assignment, update.
+
+Rollouts run `horizon` steps of all N worlds with no host synchronisation. Control states train on
+GAE; design states wait on the device (`DesignReturns`) until their episode ends and train in the
+epoch their Monte-Carlo return becomes known [12.4]. The update follows [12.3-12.5]: the
+observation normaliser is updated once per epoch with the batch's rows, values are recomputed,
+return trackers scale the targets, advantages are standardised per kind, and each of the passes
+shuffles the batch, orders it by stage and takes one critic and one actor step per minibatch.
+The only host transfer of an update is one [3] tensor of per-stage state counts, from which every
+minibatch's stage slices follow.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ..config import PPOConfig
+from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, CoDesignEnv, EnvActions
+from ..policies import BodyGenCritic, BodyGenPolicy
+from .normalizer import ObservationNorm, ReturnScale
+from .returns import DesignReturns, control_gae
+
+_STAGES = (0, 1, 2)
+
+
+@dataclass
+class Batch:
+  """Flat training states ([M, ...]; `valid` marks the ones to train), on the device."""
+
+  rows: torch.Tensor  # [M, L, D] raw observation rows
+  valid_rows: torch.Tensor  # [M, L] bool
+  index: torch.Tensor  # [M, L] int64
+  stage: torch.Tensor  # [M] int64
+  topology: torch.Tensor  # [M, L] int64
+  attributes: torch.Tensor  # [M, L, 5]
+  control: torch.Tensor  # [M, L]
+  log_prob: torch.Tensor  # [M]
+  advantage: torch.Tensor  # [M]
+  target: torch.Tensor  # [M] scaled value target
+  valid: torch.Tensor  # [M] bool
+
+  def take(self, idx: torch.Tensor) -> Batch:
+    return Batch(**{k: v[idx] for k, v in self.__dict__.items()})
+
+  def actions(self) -> EnvActions:
+    return EnvActions(self.topology, self.attributes, self.control)
+
+
+class BodyGenPPO:
+  """Policy, critic, normalisers, optimisers and rollout storage of one run.
+
+  Args:
+    env: the vectorised env (its device is used for everything).
+    cfg: PPO settings; the horizon is ceil(cfg.batch / num_worlds).
+  """
+
+  def __init__(self, env: CoDesignEnv, cfg: PPOConfig):
+    self.env, self.cfg = env, cfg
+    spec, dev = env.spec, env.device
+    self.policy = BodyGenPolicy(spec).to(dev)
+    self.critic = BodyGenCritic(spec).to(dev)
+    self.obs_norm = ObservationNorm(spec.obs_dim).to(dev)
+    self.design_scale = ReturnScale().to(dev)
+    self.control_scale = ReturnScale().to(dev)
+    self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr)
+    self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr)
+    n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
+    self.horizon = max(1, math.ceil(cfg.batch / n))
+    H = self.horizon
+    f32, i64, b = torch.float32, torch.int64, torch.bool
+
+    def z(shape, dtype):
+      return torch.zeros(shape, dtype=dtype, device=dev)
+
+    self.store = {
+      "rows": z((H + 1, n, L, D), f32),
+      "valid_rows": z((H + 1, n, L), b),
+      "index": z((H + 1, n, L), i64),
+      "stage": z((H + 1, n), i64),
+      "final_rows": z((H, n, L, D), f32),
+      "final_valid": z((H, n, L), b),
+      "final_index": z((H, n, L), i64),
+      "topology": z((H, n, L), i64),
+      "attributes": z((H, n, L, 5), f32),
+      "control": z((H, n, L), f32),
+      "log_prob": z((H, n), f32),
+      "reward": z((H, n), f32),
+      "terminated": z((H, n), b),
+      "done": z((H, n), b),
+    }
+    fields = {
+      "rows": ((L, D), f32),
+      "valid_rows": ((L,), b),
+      "index": ((L,), i64),
+      "stage": ((), i64),
+      "topology": ((L,), i64),
+      "attributes": ((L, 5), f32),
+      "control": ((L,), f32),
+      "log_prob": ((), f32),
+    }
+    self.design = DesignReturns(n, spec.num_topology_steps + spec.num_attribute_steps, fields, dev)
+
+  # ------------------------------------------------------------------------------------ rollout
+  def _put_obs(self, t: int, obs) -> None:
+    s = self.store
+    s["rows"][t].copy_(obs.limb_obs)
+    s["valid_rows"][t].copy_(obs.limb_valid)
+    s["index"][t].copy_(obs.limb_index)
+    s["stage"][t].copy_(obs.stage)
+
+  def act(self, obs, deterministic: bool = False) -> tuple[EnvActions, torch.Tensor]:
+    """Actions and [N] log-probabilities for the env's current observation (no host sync)."""
+    with torch.no_grad():
+      rows = self.obs_norm(obs.limb_obs)
+      return self.policy.sample_all_stages(rows, obs.limb_index, obs.limb_valid, obs.stage, deterministic)
+
+  def collect(self) -> dict[str, torch.Tensor]:
+    """One rollout of `horizon` steps; returns device scalars of the episodes that ended in it."""
+    env, s = self.env, self.store
+    stats = {k: torch.zeros((), device=env.device) for k in ("episodes", "return_sum", "length_sum", "limb_sum")}
+    obs = env.obs
+    for t in range(self.horizon):
+      self._put_obs(t, obs)
+      actions, log_prob = self.act(obs)
+      s["topology"][t].copy_(actions.topology)
+      s["attributes"][t].copy_(actions.attributes)
+      s["control"][t].copy_(actions.control)
+      s["log_prob"][t].copy_(log_prob)
+      designing = obs.stage < STAGE_CONTROL
+      step = torch.where(obs.stage == STAGE_ATTRIBUTE, env.spec.num_topology_steps, env.topology_steps)
+      self.design.record(
+        step,
+        designing,
+        {
+          "rows": obs.limb_obs,
+          "valid_rows": obs.limb_valid,
+          "index": obs.limb_index,
+          "stage": obs.stage,
+          "topology": actions.topology,
+          "attributes": actions.attributes,
+          "control": actions.control,
+          "log_prob": log_prob,
+        },
+      )
+      obs, reward, terminated, truncated, info = env.step(actions)
+      done = info["episode_done"]
+      s["reward"][t].copy_(reward)
+      s["terminated"][t].copy_(terminated)
+      s["done"][t].copy_(done)
+      final = info["final_obs"]
+      s["final_rows"][t].copy_(final.limb_obs)
+      s["final_valid"][t].copy_(final.limb_valid)
+      s["final_index"][t].copy_(final.limb_index)
+      self.design.finish(done, info["episode_return"])
+      w = done.float()
+      stats["episodes"] += w.sum()
+      stats["return_sum"] += (w * info["episode_return"]).sum()
+      stats["length_sum"] += (w * info["episode_length"].float()).sum()
+      stats["limb_sum"] += (w * final.limb_valid.sum(1).float()).sum()
+    self._put_obs(self.horizon, obs)
+    return stats
+
+  # ------------------------------------------------------------------------------------ update
+  def _values(self, rows, index, valid, stage) -> torch.Tensor:
+    """Critic values in return units ([M]), each state scaled by its stage's tracker."""
+    with torch.no_grad():
+      v = self.critic(self.obs_norm(rows), index, valid, stage)
+    sigma = torch.where(stage == STAGE_CONTROL, self.control_scale.std, self.design_scale.std).float()
+    return v * (sigma + 1e-8)
+
+  def build_batch(self) -> Batch:
+    """The epoch's control states (GAE) and ready design states (Monte-Carlo), flattened."""
+    s, cfg = self.store, self.cfg
+    H, n = self.horizon, self.env.num_worlds
+    ready, design_target, design_valid = self.design.take_ready()
+    control_valid = (s["stage"][:H] == STAGE_CONTROL).flatten()
+    # observation normaliser: every valid row of the batch's states, once per epoch
+    rows_all = torch.cat([s["rows"][:H].flatten(0, 1), ready["rows"]])
+    row_keep = torch.cat(
+      [s["valid_rows"][:H].flatten(0, 1) & control_valid[:, None], ready["valid_rows"] & design_valid[:, None]]
+    )
+    self.obs_norm.update(rows_all.flatten(0, 1), row_keep.flatten())
+    flat = lambda k: s[k].flatten(0, 1)  # noqa: E731
+    value = self._values(
+      flat("rows")[: H * n], flat("index")[: H * n], flat("valid_rows")[: H * n], flat("stage")[: H * n]
+    ).view(H, n)
+    after = self._values(
+      s["rows"][1:].flatten(0, 1),
+      s["index"][1:].flatten(0, 1),
+      s["valid_rows"][1:].flatten(0, 1),
+      s["stage"][1:].flatten(0, 1),
+    ).view(H, n)
+    control = torch.full((H * n,), STAGE_CONTROL, dtype=torch.int64, device=value.device)
+    at_final = self._values(flat("final_rows"), flat("final_index"), flat("final_valid"), control).view(H, n)
+    next_value = torch.where(s["done"], at_final, after)
+    adv, target = control_gae(s["reward"], value, next_value, s["terminated"], s["done"], cfg.gamma, cfg.gae_lambda)
+    adv, target = adv.flatten(), target.flatten()
+    design_value = self._values(ready["rows"], ready["index"], ready["valid_rows"], ready["stage"])
+    design_adv = design_target - design_value
+    # return trackers, then targets in units of the updated std; advantages standardised per kind
+    self.control_scale.update(target, control_valid)
+    self.design_scale.update(design_target, design_valid)
+    target = self.control_scale.scale(target)
+    design_target = self.design_scale.scale(design_target)
+    adv = _standardise(adv, control_valid)
+    design_adv = _standardise(design_adv, design_valid)
+    return Batch(
+      rows=torch.cat([flat("rows")[: H * n], ready["rows"]]),
+      valid_rows=torch.cat([flat("valid_rows")[: H * n], ready["valid_rows"]]),
+      index=torch.cat([flat("index")[: H * n], ready["index"]]),
+      stage=torch.cat([flat("stage")[: H * n], ready["stage"]]),
+      topology=torch.cat([flat("topology"), ready["topology"]]),
+      attributes=torch.cat([flat("attributes"), ready["attributes"]]),
+      control=torch.cat([flat("control"), ready["control"]]),
+      log_prob=torch.cat([flat("log_prob"), ready["log_prob"]]),
+      advantage=torch.cat([adv, design_adv]),
+      target=torch.cat([target, design_target]),
+      valid=torch.cat([control_valid, design_valid]),
+    )
+
+  def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+    """`passes` passes of stage-ordered minibatches; returns device scalars (mean losses)."""
+    cfg = self.cfg
+    dev = batch.stage.device
+    key = torch.where(batch.valid, batch.stage, len(_STAGES))
+    counts = torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)].cpu().tolist()  # the one host transfer
+    total = sum(counts)
+    num_minibatches = total // cfg.minibatch
+    starts = [sum(counts[:s]) for s in _STAGES]
+    losses = {k: torch.zeros((), device=dev) for k in ("policy_loss", "value_loss", "entropy", "clip_fraction")}
+    steps = 0
+    for _ in range(cfg.passes):
+      perm = torch.randperm(key.shape[0], device=dev)
+      order = perm[torch.sort(key[perm], stable=True).indices]
+      for m in range(num_minibatches):
+        lo, hi = m * cfg.minibatch, (m + 1) * cfg.minibatch
+        mb = batch.take(order[lo:hi])
+        parts = [(st, max(lo, starts[st]) - lo, min(hi, starts[st] + counts[st]) - lo) for st in _STAGES]
+        parts = [(st, a, b) for st, a, b in parts if b > a]
+        self._critic_step(mb, parts)
+        self._actor_step(mb, parts, losses)
+        steps += 1
+    return {k: v / max(steps, 1) for k, v in losses.items()}
+
+  def _critic_step(self, mb: Batch, parts) -> None:
+    rows = self.obs_norm(mb.rows)
+    pred = torch.cat([self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b]) for st, a, b in parts])
+    loss = (pred - mb.target).pow(2).mean()
+    self.value_opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip)
+    self.value_opt.step()
+    self._last_value_loss = loss.detach()
+
+  def _actor_step(self, mb: Batch, parts, losses) -> None:
+    rows = self.obs_norm(mb.rows)
+    actions = mb.actions()
+    log_probs, entropies = [], []
+    for st, a, b in parts:
+      part = (actions.topology, actions.attributes, actions.control)[st][a:b]
+      lp, ent = self.policy.stage_log_prob(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], part)
+      log_probs.append(lp)
+      entropies.append(ent)
+    ratio = (torch.cat(log_probs) - mb.log_prob).exp()
+    clipped = ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip)
+    loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
+    self.policy_opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip)
+    self.policy_opt.step()
+    losses["policy_loss"] += loss.detach()
+    losses["value_loss"] += self._last_value_loss
+    losses["entropy"] += torch.cat(entropies).mean().detach()
+    losses["clip_fraction"] += ((ratio - 1.0).abs() > self.cfg.clip).float().mean().detach()
+
+
+def _standardise(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+  """(x - mean) / std over the valid entries (others unchanged)."""
+  w = valid.float()
+  n = w.sum().clamp_min(1.0)
+  mean = (w * x).sum() / n
+  std = ((w * (x - mean) ** 2).sum() / (n - 1).clamp_min(1.0)).sqrt()
+  return torch.where(valid, (x - mean) / (std + 1e-8), x)

@@ -1,0 +1,227 @@
+"""Train co-design end to end: `python -m gecode_warp.train --task crawler --num-worlds 4096`.
+
+Each epoch collects one rollout of all worlds (horizon = ceil(batch / num_worlds)), builds the
+batch (control GAE + the design states whose episodes ended) and runs the PPO passes. The run
+directory holds `config.json`, TensorBoard events and `checkpoint.pt` (written atomically).
+`--resume RUN_DIR` continues exactly from the last checkpoint; `--eval CHECKPOINT` runs the
+deterministic policy (Gaussian means, argmax topology) and exports the best designs as MJCF.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+import warp as wp
+
+from .cli import parse_config
+from .config import PPOConfig, TrainConfig
+from .env import CoDesignEnv
+from .export import export_mjcf
+from .ppo.bodygen import BodyGenPPO
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def resolve(cfg: TrainConfig) -> TrainConfig:
+  """Fill the device-dependent defaults: CUDA if available, else CPU with a small world count."""
+  device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
+  worlds = cfg.num_worlds or (4096 if device.startswith("cuda") else 16)
+  if worlds < 1:
+    raise ValueError(f"num_worlds must be >= 1, got {worlds}")
+  return dataclasses.replace(cfg, device=device, num_worlds=worlds)
+
+
+class Trainer:
+  """One run: env, learner, logging and checkpoints."""
+
+  def __init__(self, cfg: TrainConfig):
+    self.cfg = cfg = resolve(cfg)
+    torch.manual_seed(cfg.seed)
+    self.env = CoDesignEnv(cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed)
+    self.ppo = BodyGenPPO(self.env, cfg.ppo)
+    self.epoch = 0
+    self.interactions = 0
+    self.run_dir = Path(cfg.run_dir)
+    self._writer = None
+
+  # ------------------------------------------------------------------------------ checkpoints
+  def state_dict(self) -> dict:
+    p = self.ppo
+    rng = {"torch": torch.get_rng_state()}
+    if self.env.device.type == "cuda":
+      rng["cuda"] = torch.cuda.get_rng_state(self.env.device)
+    return {
+      "config": dataclasses.asdict(self.cfg),
+      "epoch": self.epoch,
+      "interactions": self.interactions,
+      "policy": p.policy.state_dict(),
+      "critic": p.critic.state_dict(),
+      "obs_norm": p.obs_norm.state_dict(),
+      "design_scale": p.design_scale.state_dict(),
+      "control_scale": p.control_scale.state_dict(),
+      "policy_opt": p.policy_opt.state_dict(),
+      "value_opt": p.value_opt.state_dict(),
+      "rng": rng,
+      "env": self.env.state_dict(),
+      "design_returns": {
+        "data": p.design.data,
+        "filled": p.design.filled,
+        "ready": p.design.ready,
+        "target": p.design.target,
+      },
+    }
+
+  def load_state_dict(self, state: dict) -> None:
+    p = self.ppo
+    for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale", "policy_opt", "value_opt"):
+      getattr(p, name).load_state_dict(state[name])
+    self.env.load_state_dict(state["env"])
+    buf = state["design_returns"]
+    for k, v in buf["data"].items():
+      p.design.data[k].copy_(v)
+    for k in ("filled", "ready", "target"):
+      getattr(p.design, k).copy_(buf[k])
+    torch.set_rng_state(state["rng"]["torch"])
+    if "cuda" in state["rng"]:
+      torch.cuda.set_rng_state(state["rng"]["cuda"], self.env.device)
+    self.epoch, self.interactions = state["epoch"], state["interactions"]
+
+  def save(self) -> Path:
+    """Write the checkpoint atomically (temporary file + rename)."""
+    self.run_dir.mkdir(parents=True, exist_ok=True)
+    path = self.run_dir / CHECKPOINT
+    tmp = path.with_suffix(".tmp")
+    torch.save(self.state_dict(), tmp)
+    os.replace(tmp, path)
+    return path
+
+  # ---------------------------------------------------------------------------------- training
+  def train(self) -> None:
+    cfg = self.cfg
+    self.run_dir.mkdir(parents=True, exist_ok=True)
+    (self.run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    from torch.utils.tensorboard import SummaryWriter
+
+    self._writer = SummaryWriter(str(self.run_dir))
+    per_epoch = self.ppo.horizon * cfg.num_worlds
+    epochs = math.ceil(cfg.interactions / per_epoch)
+    if self.epoch == 0:
+      self.env.reset()
+    print(
+      f"[gecode_warp] {cfg.task}: {cfg.num_worlds} worlds on {self.env.device}, horizon {self.ppo.horizon}, "
+      f"{epochs} epochs of {per_epoch} transitions -> {self.run_dir}",
+      flush=True,
+    )
+    pending: dict[str, torch.Tensor] = {}
+    t_log = time.perf_counter()
+    steps_since = 0
+    while self.epoch < epochs:
+      stats = self.ppo.collect()
+      losses = self.ppo.update(self.ppo.build_batch())
+      self.epoch += 1
+      self.interactions += per_epoch
+      steps_since += per_epoch
+      for k, v in {**stats, **losses}.items():
+        pending[k] = pending.get(k, torch.zeros((), device=v.device)) + v
+      if self.epoch % cfg.log_every == 0 or self.epoch == epochs:
+        keys = list(pending)
+        values = dict(zip(keys, torch.stack([pending[k] for k in keys]).cpu().tolist(), strict=True))  # one transfer
+        elapsed = time.perf_counter() - t_log
+        self._log(values, steps_since / max(elapsed, 1e-9))
+        pending, steps_since, t_log = {}, 0, time.perf_counter()
+      if self.epoch % cfg.checkpoint_every == 0 or self.epoch == epochs:
+        self.save()
+    self._writer.close()
+
+  def _log(self, values: dict[str, float], steps_per_s: float) -> None:
+    episodes = values.pop("episodes")
+    mean = lambda k: values.pop(k) / episodes if episodes else float("nan")  # noqa: E731
+    ret, length, limbs = mean("return_sum"), mean("length_sum"), mean("limb_sum")
+    n_log = self.cfg.log_every
+    losses = {k: v / n_log for k, v in values.items()}
+    print(
+      f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s | episodes {int(episodes):6d}"
+      f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {losses['policy_loss']:+.4f}"
+      f" | value {losses['value_loss']:.4f}",
+      flush=True,
+    )
+    w = self._writer
+    for k, v in {
+      "episode/return": ret,
+      "episode/length": length,
+      "design/limbs": limbs,
+      "perf/steps_per_s": steps_per_s,
+      **{f"loss/{k}": v for k, v in losses.items()},
+    }.items():
+      if math.isfinite(v):
+        w.add_scalar(k, v, self.interactions)
+
+  # -------------------------------------------------------------------------------- evaluation
+  def evaluate(self, episodes: int, top: int = 3) -> dict:
+    """Deterministic episodes in a fresh env of `episodes` worlds: mean return and best designs."""
+    env = CoDesignEnv(self.cfg.task, episodes, device=self.env.device, seed=self.cfg.seed + 1)
+    obs = env.reset()
+    returns = torch.full((episodes,), float("nan"), device=env.device)
+    designs = env.space.initial(episodes)
+    limit = env.spec.num_topology_steps + env.spec.num_attribute_steps + env.spec.max_control_steps
+    for step in range(limit):
+      if step % 50 == 0 and not returns.isnan().any():  # every world finished one episode (a host check)
+        break
+      actions, _ = self.ppo.act(obs, deterministic=True)
+      obs, _, _, _, info = env.step(actions)
+      committed = info["design_committed"] & returns.isnan()
+      keep = committed[:, None]
+      designs.slot_active.copy_(torch.where(keep, env.design.slot_active, designs.slot_active))
+      designs.latent.copy_(torch.where(keep[..., None], env.design.latent, designs.latent))
+      designs.birth.copy_(torch.where(keep, env.design.birth, designs.birth))
+      first = info["episode_done"] & returns.isnan()
+      returns = torch.where(first, info["episode_return"], returns)
+    order = torch.argsort(returns, descending=True)[:top].tolist()
+    return {
+      "mean_return": float(returns.nanmean()),
+      "returns": returns.cpu().tolist(),
+      "best": [(float(returns[w]), export_mjcf(env.space, designs, w)) for w in order],
+    }
+
+
+def _saved_config(state: dict, **changes) -> TrainConfig:
+  """The TrainConfig stored in a checkpoint, with `changes` applied."""
+  saved = dict(state["config"])
+  ppo = PPOConfig(**saved.pop("ppo"))
+  return dataclasses.replace(TrainConfig(**saved, ppo=ppo), **changes)
+
+
+def main(argv: list[str] | None = None) -> None:
+  cfg = parse_config(TrainConfig, argv, description=__doc__)
+  wp.config.log_level = wp.LOG_WARNING  # no per-module load lines of Warp's compiler
+  if cfg.resume:
+    state = torch.load(Path(cfg.resume) / CHECKPOINT, map_location="cpu", weights_only=False)
+    trainer = Trainer(_saved_config(state, resume=cfg.resume))
+    trainer.load_state_dict(state)
+    trainer.train()
+  elif cfg.eval:
+    state = torch.load(cfg.eval, map_location="cpu", weights_only=False)
+    trainer = Trainer(_saved_config(state, device=cfg.device or state["config"]["device"]))
+    p = trainer.ppo
+    for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale"):
+      getattr(p, name).load_state_dict(state[name])
+    result = trainer.evaluate(cfg.eval_episodes)
+    out = Path(cfg.eval).parent / "eval"
+    out.mkdir(exist_ok=True)
+    for rank, (ret, xml) in enumerate(result["best"]):
+      (out / f"best_{rank}.xml").write_text(xml)
+      print(f"design {rank}: return {ret:.2f} -> {out / f'best_{rank}.xml'}")
+    print(f"deterministic evaluation over {cfg.eval_episodes} episodes: mean return {result['mean_return']:.2f}")
+  else:
+    Trainer(cfg).train()
+
+
+if __name__ == "__main__":
+  main(sys.argv[1:])

@@ -1,0 +1,59 @@
+"""A short CPU training run, its artefacts, exact resume and deterministic evaluation."""
+
+import json
+
+import torch
+
+from gecode_warp.train import CHECKPOINT, main
+
+ARGS = [
+  "--task",
+  "cheetah",
+  "--num-worlds",
+  "6",
+  "--ppo.batch",
+  "60",
+  "--ppo.minibatch",
+  "32",
+  "--ppo.passes",
+  "2",
+  "--seed",
+  "3",
+]
+
+
+def params(path):
+  state = torch.load(path, map_location="cpu", weights_only=False)
+  return state, torch.cat(
+    [p.flatten() for p in state["policy"].values()] + [p.flatten() for p in state["critic"].values()]
+  )
+
+
+def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
+  straight, split = tmp_path / "straight", tmp_path / "split"
+  main(ARGS + ["--interactions", "240", "--run-dir", str(straight)])
+  out = capsys.readouterr().out
+  assert "epoch     4" in out and "steps/s" in out and "return" in out
+  assert json.loads((straight / "config.json").read_text())["task"] == "cheetah"
+  assert any(p.name.startswith("events.out.tfevents") for p in straight.iterdir())
+  state, final = params(straight / CHECKPOINT)
+  assert state["epoch"] == 4 and state["interactions"] == 240
+  # the same run stopped after 2 epochs and resumed gives the same networks
+  main(ARGS + ["--interactions", "120", "--run-dir", str(split)])
+  state, _ = params(split / CHECKPOINT)
+  state["config"]["interactions"] = 240  # extend the run's target and continue
+  torch.save(state, split / CHECKPOINT)
+  main(["--resume", str(split)])
+  state, resumed = params(split / CHECKPOINT)
+  assert state["epoch"] == 4
+  torch.testing.assert_close(resumed, final, rtol=0, atol=0)
+
+
+def test_deterministic_evaluation_exports_designs(tmp_path, capsys):
+  run = tmp_path / "run"
+  main(ARGS + ["--interactions", "60", "--run-dir", str(run)])
+  main(["--eval", str(run / CHECKPOINT), "--eval-episodes", "3"])
+  out = capsys.readouterr().out
+  assert "deterministic evaluation over 3 episodes: mean return" in out
+  xml = (run / "eval" / "best_0.xml").read_text()
+  assert xml.startswith("<mujoco") and "<motor" in xml
