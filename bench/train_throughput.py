@@ -1,0 +1,71 @@
+"""End-to-end training throughput: env steps/s of rollout + update, split into the two.
+
+Runs `--epochs` epochs of `BodyGenPPO` (BodyGen's PPO settings: batch 50 000, minibatch 2048,
+10 passes) after `--warmup` epochs, timing `collect()` and `build_batch() + update()` with
+device synchronisation around each, and extrapolates the wall-clock of a 50 M-interaction run
+(target on one H100: at most 20 minutes).
+
+    python bench/train_throughput.py --task crawler --num-worlds 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING
+
+from gecode_warp.config import PPOConfig  # noqa: E402
+from gecode_warp.env import CoDesignEnv  # noqa: E402
+from gecode_warp.ppo.bodygen import BodyGenPPO  # noqa: E402
+
+
+def sync(device: torch.device) -> None:
+  if device.type == "cuda":
+    torch.cuda.synchronize(device)
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--task", default="crawler")
+  parser.add_argument("--num-worlds", type=int, default=4096)
+  parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+  parser.add_argument("--warmup", type=int, default=2)
+  parser.add_argument("--epochs", type=int, default=5)
+  parser.add_argument("--batch", type=int, default=50_000)
+  parser.add_argument("--minibatch", type=int, default=2048)
+  parser.add_argument("--passes", type=int, default=10)
+  parser.add_argument("--interactions", type=int, default=50_000_000, help="run length to extrapolate to")
+  args = parser.parse_args()
+  env = CoDesignEnv(args.task, args.num_worlds, device=args.device)
+  ppo = BodyGenPPO(env, PPOConfig(batch=args.batch, minibatch=args.minibatch, passes=args.passes))
+  env.reset()
+  rollout = update = 0.0
+  for epoch in range(args.warmup + args.epochs):
+    sync(env.device)
+    t0 = time.perf_counter()
+    ppo.collect()
+    sync(env.device)
+    t1 = time.perf_counter()
+    ppo.update(ppo.build_batch())
+    sync(env.device)
+    t2 = time.perf_counter()
+    if epoch >= args.warmup:
+      rollout += t1 - t0
+      update += t2 - t1
+  per_epoch = ppo.horizon * args.num_worlds
+  steps = per_epoch * args.epochs
+  total = rollout + update
+  run_min = args.interactions / (steps / total) / 60
+  name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
+  print("| task | worlds | device | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) | steps/s (train) |"
+        " 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|")
+  print(f"| {args.task} | {args.num_worlds} | {name} | {ppo.horizon} | {rollout / args.epochs:.3f} | "
+        f"{update / args.epochs:.3f} | {steps / rollout:,.0f} | {steps / total:,.0f} | {run_min:.1f} |")
+
+
+if __name__ == "__main__":
+  main()
