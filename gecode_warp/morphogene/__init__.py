@@ -1,0 +1,1 @@
+"""Morphogene-space construction: the RAE's structural targets (topology classes, tree-edit distances) [13]."""
