@@ -1,0 +1,141 @@
+"""Morphogene-driven co-design [13.3-13.5]: AdaConcat conditioning, the proximity reward and the
+per-epoch Morphogene update (hits, local/global best, adaptive beta, elimination, sampling).
+
+Everything is tensor code on the device with fixed shapes (no host synchronisation): the pool
+holds `num_genes` anchors and an `alive` mask; eliminated anchors keep their slot.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass(frozen=True, kw_only=True)
+class MorphogeneConfig:
+  """GeCode's co-design hyper-parameters [13.6]."""
+
+  num_genes: int = 5
+  tau_sim: float = 0.4
+  lambda_hit: float = 1000.0
+  eta: float = 0.1
+  min_hits: int = 5
+  top_n: int = 5
+  temperature: float = 1.0
+
+
+class AdaConcat(nn.Module):
+  """Limb-wise condition of a Morphogene [13.3]: e_i = Emb(index_i), [Delta, alpha, beta] = f(e_i),
+  G_i = Delta * ((1 + alpha) * G + beta). With `direct=True` (the ablation) every limb gets G.
+
+  forward(gene [B, g], index [B, L] int64) -> [B, L, g].
+  """
+
+  def __init__(self, gene_dim: int = 32, num_index: int = 256, embed: int = 64, direct: bool = False):
+    super().__init__()
+    self.gene_dim, self.direct = gene_dim, direct
+    self.embedding = nn.Embedding(num_index, embed)
+    self.modulation = nn.Linear(embed, 3 * gene_dim)
+
+  def forward(self, gene: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    g = gene[:, None, :].expand(index.shape + (self.gene_dim,))
+    if self.direct:
+      return g
+    delta, alpha, beta = self.modulation(self.embedding(index)).chunk(3, dim=-1)
+    return delta * ((1.0 + alpha) * g + beta)
+
+
+def adaconcat_diagnostics(cond: torch.Tensor, gene: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor]:
+  """D_limb, D_mod and R_between of one robot's limb conditions [13.8].
+
+  Args: cond [L, g] limb conditions, gene [g], valid [L] bool (N_L = valid.sum() >= 2).
+  """
+  c = cond[valid]
+  n = c.shape[0]
+  norm = gene.norm().clamp_min(1e-12)
+  pair = torch.cdist(c[None], c[None])[0]
+  d_limb = pair.triu(1).sum() * 2.0 / (n * (n - 1)) / norm
+  d_mod = (c - gene).norm(dim=-1).mean() / norm
+  mu = c.mean(0)
+  r_between = (c - mu).pow(2).sum() / c.pow(2).sum().clamp_min(1e-12)
+  return {"d_limb": d_limb, "d_mod": d_mod, "r_between": r_between}
+
+
+def proximity_reward(codes: torch.Tensor, genes: torch.Tensor, cfg: MorphogeneConfig) -> torch.Tensor:
+  """lambda_hit * 1[cos(z, G) >= tau_sim] per episode: codes [K, g], genes [K, g] -> [K] [13.4]."""
+  hit = F.cosine_similarity(codes, genes, dim=-1) >= cfg.tau_sim
+  return cfg.lambda_hit * hit.to(codes.dtype)
+
+
+class MorphogenePool(nn.Module):
+  """N_G Morphogene anchors with their sampling distribution (buffers: they checkpoint).
+
+  Buffers: genes [N_G, g], alive [N_G] bool, probs [N_G] (0 for eliminated anchors).
+  """
+
+  def __init__(self, initial: torch.Tensor, cfg: MorphogeneConfig):
+    super().__init__()
+    if initial.dim() != 2 or initial.shape[0] != cfg.num_genes:
+      raise ValueError(f"initial genes must be [{cfg.num_genes}, g], got {list(initial.shape)}")
+    self.cfg = cfg
+    self.register_buffer("genes", initial.clone().float())
+    self.register_buffer("alive", torch.ones(cfg.num_genes, dtype=torch.bool, device=initial.device))
+    self.register_buffer("probs", torch.full((cfg.num_genes,), 1.0 / cfg.num_genes, device=initial.device))
+
+  def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """[n] int64 anchor indices drawn from `probs` (Gumbel-max: no host sync)."""
+    u = torch.rand(n, self.cfg.num_genes, generator=generator, device=self.genes.device).clamp_min(1e-20)
+    return (self.probs.clamp_min(1e-30).log() - (-u.log()).log()).argmax(-1)
+
+  def best(self) -> int:
+    """The anchor deterministic evaluation uses: argmax p."""
+    return int(self.probs.argmax())
+
+  def update(
+    self, gene_index: torch.Tensor, codes: torch.Tensor, returns: torch.Tensor, valid: torch.Tensor
+  ) -> dict[str, torch.Tensor]:
+    """One epoch's update from its finished episodes [13.5], in place.
+
+    Args:
+      gene_index: [K] int64 anchor each episode was conditioned on.
+      codes: [K, g] encoder codes of the episodes' final designs.
+      returns: [K] task returns R (proximity bonus excluded).
+      valid: [K] bool, the entries that are finished episodes of this epoch.
+    Returns:
+      device tensors: hits [N_G], eliminated [N_G] bool, beta [N_G], q [N_G].
+    """
+    cfg, genes = self.cfg, self.genes
+    ng = cfg.num_genes
+    cos = F.cosine_similarity(codes, genes[gene_index], dim=-1)
+    hit = valid & (cos >= cfg.tau_sim) & self.alive[gene_index]
+    member = hit[None, :] & (gene_index[None, :] == torch.arange(ng, device=genes.device)[:, None])  # [N_G, K]
+    scores = torch.where(member, returns[None, :].float(), -math.inf)
+    counts = member.sum(1)
+    has = counts > 0
+    local_r, local_k = scores.max(1)
+    any_hit = has.any()
+    glob_gene = torch.argmax(torch.where(has, local_r, -math.inf))
+    glob_r, glob_z = local_r[glob_gene], codes[local_k[glob_gene]]
+    beta = ((glob_r - local_r) / glob_r.abs().clamp_min(1.0)).clamp(max=1.0)
+    target = (1.0 - beta[:, None]) * codes[local_k] + beta[:, None] * glob_z[None, :]
+    moved = (1.0 - cfg.eta) * genes + cfg.eta * target
+    genes.copy_(torch.where((has & any_hit)[:, None], moved, genes))
+    # q: mean of the top-N returns of each anchor's hits
+    k = min(cfg.top_n, scores.shape[1])
+    top = scores.topk(k, dim=1).values
+    finite = torch.isfinite(top)
+    q = torch.where(finite, top, 0.0).sum(1) / finite.sum(1).clamp_min(1)
+    # eliminate anchors with fewer than H_min hits, never the last: keep the most hits (ties: higher q)
+    keep = self.alive & (counts >= cfg.min_hits)
+    rank = torch.where(self.alive, counts.float() * 1e12 + q.clamp(-1e11, 1e11), -math.inf)
+    fallback = torch.zeros_like(keep).scatter_(0, rank.argmax().reshape(1), True)
+    keep = torch.where(keep.any(), keep, fallback)
+    eliminated = self.alive & ~keep
+    self.alive.copy_(keep)
+    logits = torch.where(keep, q / cfg.temperature, -math.inf)
+    self.probs.copy_(torch.softmax(logits, 0))
+    return {"hits": counts, "eliminated": eliminated, "beta": torch.where(has, beta, 0.0), "q": q}

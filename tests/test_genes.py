@@ -1,0 +1,88 @@
+"""Morphogene equations against hand-computed examples [13.3-13.5, 13.8]."""
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from gecode_warp.morphogene.genes import (
+  AdaConcat,
+  MorphogeneConfig,
+  MorphogenePool,
+  adaconcat_diagnostics,
+  proximity_reward,
+)
+
+
+def test_adaconcat_equation_and_direct_ablation():
+  ada = AdaConcat(gene_dim=2, num_index=8, embed=3)
+  with torch.no_grad():
+    ada.embedding.weight.copy_(torch.arange(24, dtype=torch.float32).reshape(8, 3) / 10)
+    ada.modulation.weight.zero_()
+    ada.modulation.bias.copy_(torch.tensor([2.0, 3.0, 0.5, -1.0, 1.0, 2.0]))  # delta, alpha, beta
+  gene = torch.tensor([[1.0, 2.0]])
+  out = ada(gene, torch.tensor([[0, 5]]))
+  expected = torch.tensor([2.0, 3.0]) * ((1 + torch.tensor([0.5, -1.0])) * gene[0] + torch.tensor([1.0, 2.0]))
+  torch.testing.assert_close(out, expected.expand(1, 2, 2))
+  direct = AdaConcat(gene_dim=2, num_index=8, embed=3, direct=True)
+  torch.testing.assert_close(direct(gene, torch.tensor([[0, 5, 7]])), gene[:, None].expand(1, 3, 2))
+
+
+def test_diagnostics():
+  cond = torch.tensor([[1.0, 0.0], [0.0, 1.0], [9.0, 9.0]])
+  gene = torch.tensor([1.0, 1.0])
+  d = adaconcat_diagnostics(cond, gene, torch.tensor([True, True, False]))
+  torch.testing.assert_close(d["d_limb"], torch.tensor(math.sqrt(2) / math.sqrt(2)))
+  torch.testing.assert_close(d["d_mod"], torch.tensor(1.0 / math.sqrt(2)))
+  torch.testing.assert_close(d["r_between"], torch.tensor(1.0 / 2.0))  # ||(.5,-.5)||^2 * 2 / (1 + 1)
+
+
+def test_proximity_reward_threshold():
+  cfg = MorphogeneConfig()
+  genes = torch.tensor([[1.0, 0.0]]).expand(3, 2)
+  angle = [math.acos(0.41), math.acos(0.39), 0.0]
+  codes = torch.tensor([[math.cos(a), math.sin(a)] for a in angle])
+  assert proximity_reward(codes, genes, cfg).tolist() == [1000.0, 0.0, 1000.0]
+
+
+def test_update_beta_elimination_and_sampling():
+  cfg = MorphogeneConfig(num_genes=3, min_hits=2, top_n=2, eta=0.1)
+  genes = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
+  pool = MorphogenePool(genes, cfg)
+  # gene 0: hits with returns 10, 4 (codes near (1,0)); gene 1: hits 20, 2, 1; gene 2: one hit only
+  z = torch.tensor([[1.0, 0.1], [1.0, -0.1], [0.1, 1.0], [0.0, 1.0], [-0.1, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+  gi = torch.tensor([0, 0, 1, 1, 1, 2, 0])  # the last one is a miss (cos 0 < 0.4)
+  ret = torch.tensor([10.0, 4.0, 20.0, 2.0, 1.0, 50.0, 99.0])
+  valid = torch.ones(7, dtype=torch.bool)
+  valid[5] = True
+  out = pool.update(gi, z, ret, valid)
+  assert out["hits"].tolist() == [2, 3, 1]
+  # global best is gene 2's single hit (R 50); beta_0 = min(1, (50 - 10) / 50) = 0.8, beta_1 = (50 - 20) / 50 = 0.6
+  torch.testing.assert_close(out["beta"], torch.tensor([0.8, 0.6, 0.0]))
+  g0 = 0.9 * genes[0] + 0.1 * (0.2 * z[0] + 0.8 * z[5])
+  g1 = 0.9 * genes[1] + 0.1 * (0.4 * z[2] + 0.6 * z[5])
+  g2 = 0.9 * genes[2] + 0.1 * z[5]
+  torch.testing.assert_close(pool.genes, torch.stack([g0, g1, g2]))
+  # gene 2 has 1 < 2 hits: eliminated; p = softmax of the mean top-2 returns (7 and 11)
+  assert pool.alive.tolist() == [True, True, False] and out["eliminated"].tolist() == [False, False, True]
+  torch.testing.assert_close(pool.probs, torch.cat([torch.softmax(torch.tensor([7.0, 11.0]), 0), torch.zeros(1)]))
+  assert pool.best() == 1
+  draws = pool.sample(4000, torch.Generator().manual_seed(0))
+  assert (draws != 2).all() and abs((draws == 1).float().mean().item() - pool.probs[1].item()) < 0.03
+  # episodes of an eliminated anchor are ignored; with no hits at all the best-ranked survivor is kept
+  out = pool.update(
+    torch.tensor([2, 0]),
+    torch.tensor([[-1.0, 0.0], [0.0, -1.0]]),
+    torch.tensor([1.0, 1.0]),
+    torch.ones(2, dtype=torch.bool),
+  )
+  assert out["hits"].tolist() == [0, 0, 0]
+  assert pool.alive.sum().item() == 1 and pool.probs.sum().item() == 1.0
+
+
+def test_cosine_uses_each_episodes_own_gene():
+  cfg = MorphogeneConfig(num_genes=2, min_hits=1, top_n=1)
+  pool = MorphogenePool(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), cfg)
+  out = pool.update(torch.tensor([1]), torch.tensor([[1.0, 0.0]]), torch.tensor([3.0]), torch.tensor([True]))
+  assert out["hits"].tolist() == [0, 0]
+  assert F.cosine_similarity(pool.genes[1:], torch.tensor([[0.0, 1.0]])).item() == 1.0
