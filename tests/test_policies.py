@@ -48,7 +48,7 @@ def test_transformer_shapes_and_condition():
   assert torch.all(out[~valid] == 0) and torch.all(out[valid].abs().sum(-1) > 0)
   cond = torch.randn(B, L, 4, dtype=torch.float64)
   conditioned = LimbTransformer(9, cond_dim=4).double()
-  assert conditioned.input.in_features == 13
+  assert conditioned.input.in_features == 9 and conditioned.reproject.in_features == 64 + 4
   assert conditioned(obs, index, valid, cond).shape == (B, L, 64)
   with pytest.raises(ValueError, match="cond_dim"):
     conditioned(obs, index, valid)

@@ -49,7 +49,9 @@ class LimbTransformer(nn.Module):
     depth: number of blocks.
     mlp: hidden width of each block's MLP.
     num_index: rows of the path-index embedding table (path indices must be < this) [4.5].
-    cond_dim: width of an optional per-limb condition concatenated to the input rows (0: none).
+    cond_dim: width of an optional per-limb condition (GeCode's AdaConcat output, 0: none). It is
+      concatenated to each token after the input projection and the (W + cond_dim)-wide token is
+      re-projected to W before the blocks [13.7].
   """
 
   def __init__(
@@ -58,8 +60,9 @@ class LimbTransformer(nn.Module):
     super().__init__()
     self.width = width
     self.cond_dim = cond_dim
-    self.input = nn.Linear(d_in + cond_dim, width)
+    self.input = nn.Linear(d_in, width)
     self.index_embedding = nn.Embedding(num_index, width)
+    self.reproject = nn.Linear(width + cond_dim, width) if cond_dim else None
     self.blocks = nn.ModuleList(_Block(width, mlp) for _ in range(depth))
 
   def forward(
@@ -78,9 +81,9 @@ class LimbTransformer(nn.Module):
     """
     if (cond is None) != (self.cond_dim == 0):
       raise ValueError(f"cond must be given exactly when cond_dim > 0 (cond_dim={self.cond_dim})")
-    if cond is not None:
-      x = torch.cat([x, cond], dim=-1)
     h = self.input(x) + self.index_embedding(index)
+    if cond is not None:
+      h = self.reproject(torch.cat([h, cond], dim=-1))
     padding = ~valid
     for block in self.blocks:
       h = block(h, padding)
