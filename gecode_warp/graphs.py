@@ -1,10 +1,11 @@
-"""Device-side loops that never synchronise with the host on CUDA.
+"""Device-side while loops.
 
-`DeviceLoop(body)` runs `body` (Warp launches only, no torch allocations) while the int32
-condition array it updates is non-zero. On CUDA, on a non-default stream, the loop is captured
-once as a CUDA graph with a conditional while node and replayed; on the CPU device, or on the
-legacy default CUDA stream (which cannot be captured), `wp.capture_while` runs it eagerly and
-reads the condition on the host.
+`DeviceLoop(condition, body)` runs `body` (Warp launches) while the one-element int32 condition
+it updates is non-zero, through `wp.capture_while`. On the CPU device that is a plain loop. On
+CUDA the condition is read on the host after every iteration, which synchronises: the bodies we
+run (`mujoco_warp.set_const`, collision) allocate device memory, and a CUDA conditional graph
+body may not (measured on an H100 with Warp 1.19: "Conditional body graph contains an
+unsupported operation (memory allocation)"). Removing that sync needs allocation-free bodies.
 """
 
 from __future__ import annotations
@@ -24,25 +25,13 @@ class DeviceLoop:
     self.condition = condition
     self._cond_wp = wp.from_torch(condition)
     self._body = body
-    self._graph = None
 
   def run(self) -> None:
     device = self.condition.device
-    wp_device = "cpu" if device.type == "cpu" else f"cuda:{device.index or 0}"
-    if device.type != "cuda":
-      with wp.ScopedDevice(wp_device):
+    if device.type == "cpu":
+      with wp.ScopedDevice("cpu"):
         wp.capture_while(self._cond_wp, self._body)
       return
-    current = torch.cuda.current_stream(device)
-    with wp.ScopedDevice(wp_device), wp.ScopedStream(wp.stream_from_torch(current)):
-      if current == torch.cuda.default_stream(device):
-        wp.capture_while(self._cond_wp, self._body)
-        return
-      if self._graph is None:
-        saved = self.condition.clone()
-        self._body()  # loads every kernel before the capture
-        self.condition.copy_(saved)
-        with wp.ScopedCapture() as capture:
-          wp.capture_while(self._cond_wp, self._body)
-        self._graph = capture.graph
-      wp.capture_launch(self._graph)
+    stream = wp.stream_from_torch(torch.cuda.current_stream(device))
+    with wp.ScopedDevice(f"cuda:{device.index or 0}"), wp.ScopedStream(stream):
+      wp.capture_while(self._cond_wp, self._body)

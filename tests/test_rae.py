@@ -1,0 +1,208 @@
+"""The Morphogene-space RAE: morphology vectors, data set, losses against hand-computed values, training and CLI."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from gecode_warp import rae as rae_cli
+from gecode_warp.design import DesignSpace
+from gecode_warp.geometry import body_geometry
+from gecode_warp.morphogene.data import MORPH_DIM, MorphologyDataset, TreeDistanceTable, morphology_vectors
+from gecode_warp.morphogene.rae import (
+  RAEConfig,
+  attribute_loss,
+  encode_dataset,
+  evaluate_rae,
+  load_encoder,
+  rae_losses,
+  save_encoder,
+  spearman_correlation,
+  topology_1nn,
+  topology_contrastive_loss,
+  train_rae,
+  tree_triplet_loss,
+)
+from gecode_warp.morphogene.trees import pairwise_tree_edit_distance
+
+TINY = RAEConfig(batch=256, epochs=5, dataset_size=3000)
+
+
+@pytest.fixture(scope="module")
+def walker():
+  space = DesignSpace("walker-regular")
+  generator = torch.Generator().manual_seed(0)
+  torch.manual_seed(0)
+  data = MorphologyDataset(space, TINY.dataset_size, generator, chunk=1024)
+  model, history = train_rae(space, TINY, generator, log=lambda line: None, data=data)
+  return space, generator, data, model, history
+
+
+# ------------------------------------------------------------------------------------------ data
+def test_morphology_vectors_read_the_model_geometry():
+  space = DesignSpace("crawler")
+  state = space.random(64, torch.Generator().manual_seed(1))
+  vec, presence = morphology_vectors(space, state)
+  assert vec.shape == (64, space.num_slots, MORPH_DIM) and vec.dtype == torch.float32
+  assert torch.equal(presence, state.slot_active)
+  assert (vec[~presence] == 0).all()
+  geo = body_geometry(space, state.slot_active, space.decode(state))
+  p = presence
+  torch.testing.assert_close(vec[..., 0:3][p], geo.body_pos[p].float())
+  torch.testing.assert_close(vec[..., 3:7][p], geo.iquat[p].float())
+  torch.testing.assert_close(vec[..., 7:10][p], geo.ipos[p].float())
+  torch.testing.assert_close(vec[..., 10][p], geo.geom_size[..., 0][p].float())
+  torch.testing.assert_close(vec[..., 11][p], state.latent[..., 2][p].float())
+  torch.testing.assert_close(vec[..., 3:7][p].norm(dim=-1), torch.ones(int(p.sum())))
+  assert (vec[:, 0, 11] == 0).all()  # the root has no motor
+
+
+def test_dataset_classes_codes_and_distances():
+  space = DesignSpace("walker-medium")
+  data = MorphologyDataset(space, 500, torch.Generator().manual_seed(2), chunk=128)
+  assert len(data) == 500 and data.vec.shape == (500, space.num_slots, MORPH_DIM)
+  assert torch.equal(data.presence, data.slot_active)
+  classes = data.classes.tolist()
+  assert sorted(set(classes)) == list(range(data.num_classes))
+  for i in range(0, 500, 7):  # classes across chunks agree with the canonical codes
+    assert data.codes[i] == data.class_codes[classes[i]]
+  assert len(set(data.class_codes)) == data.num_classes
+  ids = torch.arange(data.num_classes)
+  full = pairwise_tree_edit_distance(data.class_codes)
+  np.testing.assert_array_equal(data.distances.lookup(ids, ids).numpy(), full)
+  table = TreeDistanceTable(data.class_codes)
+  np.testing.assert_array_equal(table.lookup(ids[:3], ids[1:]).numpy(), full[:3, 1:])
+
+
+# ---------------------------------------------------------------------------------------- losses
+def test_attribute_loss_counts_present_slots_only():
+  presence = torch.tensor([[True, True, False], [True, False, False]])
+  vec = torch.zeros(2, 3, MORPH_DIM)
+  vec_hat = torch.full((2, 3, MORPH_DIM), 1e3)
+  vec_hat[presence] = 0.0
+  vec_hat[0, 0, 0], vec_hat[0, 1, 5], vec_hat[1, 0, 11] = 1.0, 2.0, -3.0
+  vec_hat.requires_grad_(True)
+  loss = attribute_loss(vec_hat, vec, presence)
+  assert loss.item() == pytest.approx((1 + 4 + 9) / 3)
+  loss.backward()
+  assert (vec_hat.grad[~presence] == 0).all()
+
+
+def test_topology_contrastive_loss_by_hand():
+  unit = torch.tensor([[1.0, 0.0], [0.6, 0.8], [0.0, 1.0], [-1.0, 0.0]])
+  classes = torch.tensor([0, 0, 0, 1])  # sample 3 has no positive and is no anchor
+  tau = 0.5
+  e = math.exp
+  a0 = (1.2 + 0.0) / 2 - math.log(e(1.2) + e(0.0) + e(-2.0))
+  a1 = (1.2 + 1.6) / 2 - math.log(e(1.2) + e(1.6) + e(-1.2))
+  a2 = (0.0 + 1.6) / 2 - math.log(e(0.0) + e(1.6) + e(0.0))
+  expected = -(a0 + a1 + a2) / 3
+  assert topology_contrastive_loss(unit, classes, tau).item() == pytest.approx(expected, rel=1e-6)
+  # two classes of two: every anchor has one positive at similarity 0 among {0, -1, 0}
+  square = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+  value = topology_contrastive_loss(square, torch.tensor([0, 0, 1, 1]), 0.1)
+  assert value.item() == pytest.approx(math.log(2.0 + math.exp(-10.0)), rel=1e-6)
+  alone = topology_contrastive_loss(square.requires_grad_(True), torch.arange(4), 0.1)
+  assert alone.item() == 0.0
+  alone.backward()
+
+
+def test_tree_triplet_loss_by_hand():
+  unit = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8], [0.8, 0.6]])
+  anchors = torch.tensor([0, 3, 1])
+  candidates = torch.tensor([0, 1, 2, 3])
+  ted = torch.tensor(
+    [
+      [0.0, 1.0, 3.0, 2.0],  # i+ = 1 (d 1.0), i- = 2 (d 0.4): 1.0 - 0.4 + 0.2 = 0.8
+      [2.0, 2.0, 2.0, 0.0],  # all others equally far: no triplet
+      [4.0, 0.0, 1.0, 4.0],  # i+ = 2 (d 0.2), i- = 0 (first of the largest, d 1.0): hinge 0
+    ]
+  )
+  assert tree_triplet_loss(unit, anchors, candidates, ted, 0.2).item() == pytest.approx(0.4)
+  # an isomorphic other sample (distance 0) is a valid positive; the anchor itself never is
+  ted0 = torch.tensor([[0.0, 0.0, 3.0, 2.0]])
+  assert tree_triplet_loss(unit, anchors[:1], candidates, ted0, 0.2).item() == pytest.approx(0.8)
+  ted_self = torch.tensor([[0.0, 3.0, 1.0, 3.0]])  # i+ = 2 (d 0.4), i- = 1 (d 1.0): hinge 0
+  assert tree_triplet_loss(unit, anchors[:1], candidates, ted_self, 0.2).item() == pytest.approx(0.0)
+
+
+# --------------------------------------------------------------------------------------- metrics
+def test_topology_1nn_and_spearman_by_hand():
+  z = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [0.1, 0.9], [-1.0, 0.05]])
+  # nearest: 0<->1, 2<->3, 4 -> 2 (cos 0.05/|.|) vs 0 (-1): 4 picks 2
+  assert topology_1nn(z, torch.tensor([0, 0, 1, 1, 2]), chunk=2) == pytest.approx(4 / 5)
+  assert topology_1nn(z, torch.tensor([0, 0, 1, 1, 1]), chunk=3) == pytest.approx(1.0)
+  # ranks (0, 1, 2, 3) and (0, 1.5, 1.5, 3): centred products sum to 4.5, squares to 5 and 4.5
+  rho = spearman_correlation(np.array([1.0, 2.0, 3.0, 4.0]), np.array([10, 20, 20, 40]))
+  assert rho == pytest.approx(4.5 / math.sqrt(5.0 * 4.5))
+  assert math.isnan(spearman_correlation(np.arange(4.0), np.ones(4)))
+  stats = pytest.importorskip("scipy.stats")
+  rng = np.random.default_rng(0)
+  x, y = rng.normal(size=300), rng.integers(0, 6, size=300)
+  assert spearman_correlation(x, y) == pytest.approx(stats.spearmanr(x, y).statistic, abs=1e-12)
+
+
+# -------------------------------------------------------------------------------------- training
+def test_short_training_lowers_the_loss_and_gives_metrics(walker):
+  space, generator, data, model, history = walker
+  assert [h["epoch"] for h in history] == list(range(1, 6))
+  for h in history:
+    assert all(math.isfinite(h[k]) for k in ("total", "attr", "mask", "reg", "topo", "tree"))
+  assert history[-1]["total"] < 0.8 * history[0]["total"]
+  assert history[-1]["attr"] < history[0]["attr"]
+  held_out = MorphologyDataset(space, 1000, generator)
+  metrics = evaluate_rae(model, held_out, TINY, generator, pairs=2000)
+  assert model.training
+  assert 0.0 <= metrics["topology_1nn"] <= 1.0
+  assert -1.0 <= metrics["spearman"] <= 1.0
+  assert set(metrics["losses"]) == {"total", "attr", "mask", "reg", "topo", "tree"}
+
+
+def test_total_weights_the_components_and_ablations(walker):
+  space, generator, data, model, _ = walker
+  idx = torch.arange(256)
+  args = (data.vec[idx], data.presence[idx], data.classes[idx], data.distances)
+  for topo, tree in ((True, True), (False, True), (True, False), (False, False)):
+    cfg = RAEConfig(use_topo_loss=topo, use_tree_loss=tree)
+    with torch.no_grad():
+      out = rae_losses(model, cfg, *args, torch.Generator().manual_seed(3))
+    expected = out["attr"] + cfg.lambda_mask * out["mask"] + cfg.lambda_reg * out["reg"]
+    expected = expected + topo * cfg.lambda_topo * out["topo"] + tree * cfg.lambda_tree * out["tree"]
+    assert out["total"].item() == pytest.approx(expected.item(), rel=1e-6)
+
+
+def test_save_load_round_trip_gives_identical_codes(walker, tmp_path):
+  space, _, data, model, _ = walker
+  path = save_encoder(tmp_path / "enc" / "encoder.pt", model, TINY, space.spec.name)
+  assert path.exists() and not list(path.parent.glob("*.tmp"))
+  encoder = load_encoder(path)
+  assert encoder.task == "walker-regular" and encoder.config == TINY
+  assert not any(p.requires_grad for p in encoder.parameters())
+  model.eval()
+  try:
+    expected = encode_dataset(model.encoder, data)
+  finally:
+    model.train()
+  got = encoder(data.vec, data.presence)
+  assert got.shape == (len(data), TINY.code_dim) and not got.requires_grad
+  assert torch.equal(got, expected)
+  assert torch.equal(F.normalize(got[:5], dim=-1), F.normalize(expected[:5], dim=-1))
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+  out = tmp_path / "rae"
+  argv = ["--task", "glider-regular", "--epochs", "2", "--dataset-size", "600", "--batch", "128"]
+  argv += ["--eval-size", "300", "--spearman-pairs", "500", "--no-use-tree-loss", "--device", "cpu", "--out", str(out)]
+  rae_cli.main(argv)
+  log = capsys.readouterr().out
+  assert "epoch    2/2" in log and "1-NN" in log
+  metrics = json.loads((out / "metrics.json").read_text())
+  assert metrics["task"] == "glider-regular" and len(metrics["history"]) == 2
+  assert metrics["config"]["use_tree_loss"] is False and metrics["config"]["epochs"] == 2
+  assert set(metrics["final_losses"]) == {"total", "attr", "mask", "reg", "topo", "tree"}
+  assert 0.0 <= metrics["eval"]["topology_1nn"] <= 1.0
+  encoder = load_encoder(out / "encoder.pt")
+  assert encoder.task == "glider-regular" and not encoder.config.use_tree_loss
