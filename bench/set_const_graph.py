@@ -45,8 +45,11 @@ def main() -> None:
   a = p.parse_args()
   space = DesignSpace(a.task, "cuda")
   sm = SupersetModel(space, a.num_worlds, staging_size=a.staging)
-  sm.write(space.random(a.num_worlds, torch.Generator("cuda").manual_seed(0)),
-           torch.arange(a.num_worlds, device="cuda"), check=False)
+  sm.write(
+    space.random(a.num_worlds, torch.Generator("cuda").manual_seed(0)),
+    torch.arange(a.num_worlds, device="cuda"),
+    check=False,
+  )
   with wp.ScopedDevice("cuda:0"):
     rows = {
       "set_const main eager": lambda: mjw.set_const(sm.model, sm.data),

@@ -61,10 +61,14 @@ def main() -> None:
   total = rollout + update
   run_min = args.interactions / (steps / total) / 60
   name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
-  print("| task | worlds | device | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) | steps/s (train) |"
-        " 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|")
-  print(f"| {args.task} | {args.num_worlds} | {name} | {ppo.horizon} | {rollout / args.epochs:.3f} | "
-        f"{update / args.epochs:.3f} | {steps / rollout:,.0f} | {steps / total:,.0f} | {run_min:.1f} |")
+  print(
+    "| task | worlds | device | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) | steps/s (train) |"
+    " 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|"
+  )
+  print(
+    f"| {args.task} | {args.num_worlds} | {name} | {ppo.horizon} | {rollout / args.epochs:.3f} | "
+    f"{update / args.epochs:.3f} | {steps / rollout:,.0f} | {steps / total:,.0f} | {run_min:.1f} |"
+  )
 
 
 if __name__ == "__main__":

@@ -8,8 +8,10 @@ When a world finishes its attribute step its design is committed into the supers
 (`SupersetModel.commit`), the world is reset to the new body with the task's reset noise, and the
 observation it gets back is already the control-stage one.
 
-Nothing in `reset`/`step` copies to the host or synchronises (no `.item()`, no Python loop over
-worlds or limbs); on CUDA the physics substeps are replayed from a captured CUDA graph.
+No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step`, and the
+physics substeps are replayed from a CUDA graph. One synchronisation remains on CUDA: the design
+commit and TerrainCrosser's lift are device loops whose condition is read on the host after each
+iteration (`graphs.DeviceLoop`), because their bodies allocate (see BENCHMARKS.md).
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")
     obs = env.reset()

@@ -243,7 +243,8 @@ class SupersetModel:
     self._run_commit()
 
   def commit(self, state: DesignState, worlds: torch.Tensor) -> None:
-    """Write the designs of the worlds where `worlds` ([N] bool) is true; no host synchronisation.
+    """Write the designs of the worlds where `worlds` ([N] bool) is true (fixed-size tensor ops;
+    on CUDA the staging loop reads its condition on the host, see `graphs.DeviceLoop`).
 
     Every tensor op has a size fixed by N; the constants are recomputed by a device-side loop over
     staging batches of K worlds, so the cost follows the number of designs committed.

@@ -3,8 +3,8 @@
 A commit runs as a device-side loop (`wp.capture_while`): `select_pending` takes up to K worlds
 marked pending, `gather_rows` copies their design rows into the K staging worlds,
 `mujoco_warp.set_const` runs on the staging model, and `scatter_rows` copies the derived rows
-back. Every launch has a fixed size (K rows or one thread), so the loop is CUDA-graph capturable;
-only the number of iterations depends on the data, and it is decided on the device.
+back. Every launch has a fixed size (K rows or one thread); only the number of iterations
+depends on the data (`select_pending` writes the remaining count, the loop's condition).
 """
 
 from __future__ import annotations
