@@ -205,3 +205,28 @@ def count(module):
 def test_parameter_counts():
   assert count(BodyGenPolicy(CRAWLER)) == pytest.approx(0.465e6, rel=0.01)
   assert count(BodyGenCritic(CRAWLER)) == pytest.approx(0.961e6, rel=0.01)
+
+
+def test_gene_conditioning():
+  from gecode_warp.policies import GeneConditioning
+  from gecode_warp.tasks import get_task
+
+  spec = get_task("crawler")
+  policy = BodyGenPolicy(spec, GeneConditioning())
+  assert abs(sum(p.numel() for p in policy.parameters()) - 0.5522e6) < 0.002e6  # the paper's GeCode policy size
+  brain_only = BodyGenPolicy(spec, GeneConditioning(stages=(2,)))
+  obs, index, valid, _ = batch(d=spec.obs_dim)
+  gene = torch.randn(obs.shape[0], 32)
+  stage = torch.full((obs.shape[0],), 2)
+  a1, lp1 = policy.sample_all_stages(obs.float(), index, valid, stage, deterministic=True, gene=gene)
+  a2, _ = policy.sample_all_stages(obs.float(), index, valid, stage, deterministic=True, gene=-gene)
+  assert not torch.equal(a1.control, a2.control)  # the control stack reads the gene
+  with pytest.raises(ValueError, match="gene-conditioned"):
+    policy.sample_all_stages(obs.float(), index, valid, stage)
+  topo = torch.zeros_like(stage)
+  d1, _ = brain_only.sample_all_stages(obs.float(), index, valid, topo, deterministic=True, gene=gene)
+  d2, _ = brain_only.sample_all_stages(obs.float(), index, valid, topo, deterministic=True, gene=-gene)
+  assert torch.equal(d1.topology, d2.topology)  # no Gene2Body: design stacks ignore the gene
+  critic = BodyGenCritic(spec, GeneConditioning())
+  v1, v2 = critic(obs.float(), index, valid, stage, gene), critic(obs.float(), index, valid, stage, -gene)
+  assert not torch.allclose(v1, v2)

@@ -12,12 +12,14 @@ padded rows contribute nothing [12.2].
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 from torch.distributions import Categorical, Distribution, Independent, Normal
 
 from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, STAGE_TOPOLOGY, EnvActions
+from ..morphogene.genes import AdaConcat
 from ..tasks import TaskSpec
 from .transformer import LimbTransformer
 
@@ -62,6 +64,38 @@ def _draw(dist: Distribution, deterministic: bool) -> torch.Tensor:
   return dist.sample()
 
 
+@dataclass(frozen=True)
+class GeneConditioning:
+  """Which stacks a Morphogene conditions (GeCode [13.3]); None everywhere means plain BodyGen.
+
+  Attributes:
+    gene_dim: Morphogene width g.
+    stages: the stages whose stacks get an AdaConcat condition (Gene2Body: 0, 1; Gene2Brain: 2).
+    direct: the Direct-Concat ablation (every limb gets G itself).
+  """
+
+  gene_dim: int = 32
+  stages: tuple[int, ...] = STAGES
+  direct: bool = False
+
+
+def _conditioned_stack(
+  d_in: int, stage: int, genes: GeneConditioning | None
+) -> tuple[LimbTransformer, nn.Module | None]:
+  if genes is None or stage not in genes.stages:
+    return LimbTransformer(d_in), None
+  return LimbTransformer(d_in, cond_dim=genes.gene_dim), AdaConcat(genes.gene_dim, direct=genes.direct)
+
+
+def _condition(net: nn.Module, stage: int, gene: torch.Tensor | None, index: torch.Tensor) -> torch.Tensor | None:
+  """AdaConcat condition [B, L, g] of `net`'s stage stack (None if that stack is unconditioned)."""
+  if not net._conditioned[stage]:
+    return None
+  if gene is None:
+    raise ValueError(f"the stage-{stage} stack is gene-conditioned: pass gene [B, g]")
+  return net.ada[stage](gene, index)
+
+
 class BodyGenPolicy(nn.Module):
   """Topology, attribute and control policies: three independent stacks with their heads [12.2].
 
@@ -69,12 +103,14 @@ class BodyGenPolicy(nn.Module):
   (d_in = D). The Gaussian standard deviations are learnable, state-independent log-std vectors shared by all limbs.
   """
 
-  def __init__(self, spec: TaskSpec):
+  def __init__(self, spec: TaskSpec, genes: GeneConditioning | None = None):
     super().__init__()
     self.max_depth = spec.max_depth
-    self.topology = LimbTransformer(spec.design_obs_dim)
-    self.attribute = LimbTransformer(spec.design_obs_dim)
-    self.control = LimbTransformer(spec.obs_dim)
+    self.topology, ada0 = _conditioned_stack(spec.design_obs_dim, STAGE_TOPOLOGY, genes)
+    self.attribute, ada1 = _conditioned_stack(spec.design_obs_dim, STAGE_ATTRIBUTE, genes)
+    self.control, ada2 = _conditioned_stack(spec.obs_dim, STAGE_CONTROL, genes)
+    self.ada = nn.ModuleList(m if m is not None else nn.Identity() for m in (ada0, ada1, ada2))
+    self._conditioned = tuple(m is not None for m in (ada0, ada1, ada2))
     width = self.control.width
     self.topology_head = nn.Linear(width, NUM_TOPOLOGY_CLASSES)
     self.attribute_head = _scaled_linear(width, NUM_ATTRIBUTES)
@@ -86,54 +122,81 @@ class BodyGenPolicy(nn.Module):
     """[B, L, D] -> [B, L, max_depth + 5]: the depth one-hot and the latents of each row [6.3]."""
     return torch.cat([obs_rows[..., : self.max_depth], obs_rows[..., -NUM_ATTRIBUTES:]], dim=-1)
 
-  def distribution(self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor) -> Distribution:
+  def distribution(
+    self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, gene: torch.Tensor | None = None
+  ) -> Distribution:
     """Per-limb distribution of `stage`'s actions, batch shape [B, L] (padded rows included, to be masked).
 
     Topology: Categorical over 3 classes; attributes: Independent Normal over 5 dims; control: scalar Normal.
+    `gene` [B, g] is each state's Morphogene (needed when the stage's stack is gene-conditioned).
     """
+    cond = _condition(self, stage, gene, index)
     if stage == STAGE_TOPOLOGY:
-      logits = self.topology_head(self.topology(self.design_rows(obs_rows), index, valid))
+      logits = self.topology_head(self.topology(self.design_rows(obs_rows), index, valid, cond))
       return Categorical(logits=logits, validate_args=False)
     if stage == STAGE_ATTRIBUTE:
-      mean = self.attribute_head(self.attribute(self.design_rows(obs_rows), index, valid))
+      mean = self.attribute_head(self.attribute(self.design_rows(obs_rows), index, valid, cond))
       return Independent(Normal(mean, self.attribute_log_std.exp(), validate_args=False), 1, validate_args=False)
     if stage == STAGE_CONTROL:
-      mean = self.control_head(self.control(obs_rows, index, valid)).squeeze(-1)
+      mean = self.control_head(self.control(obs_rows, index, valid, cond)).squeeze(-1)
       return Normal(mean, self.control_log_std.exp(), validate_args=False)
     raise ValueError(f"stage {stage} not in {STAGES}")
 
   def _stage_distributions(
-    self, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, stage: torch.Tensor
+    self,
+    obs_rows: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    stage: torch.Tensor,
+    gene: torch.Tensor | None = None,
   ) -> Iterator[tuple[int, torch.Tensor, Distribution]]:
     """(stage s, [K] int64 states of stage s, their distribution) for each stage present; syncs with the host."""
     for s in STAGES:
       rows = (stage == s).nonzero().squeeze(1)
       if rows.numel():
-        yield s, rows, self.distribution(s, obs_rows[rows], index[rows], valid[rows])
+        g = None if gene is None else gene[rows]
+        yield s, rows, self.distribution(s, obs_rows[rows], index[rows], valid[rows], g)
 
   def stage_log_prob(
-    self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, action: torch.Tensor
+    self,
+    stage: int,
+    obs_rows: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    action: torch.Tensor,
+    gene: torch.Tensor | None = None,
   ) -> tuple[torch.Tensor, torch.Tensor]:
     """([B] log-probability, [B] entropy) of states that are all in `stage`, for their stage action part
     (topology [B, L], attributes [B, L, 5] or control [B, L]); no host sync."""
-    dist = self.distribution(stage, obs_rows, index, valid)
+    dist = self.distribution(stage, obs_rows, index, valid, gene)
     return _valid_sum(dist.log_prob(action), valid), _valid_sum(dist.entropy(), valid)
 
   def log_prob(
-    self, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, stage: torch.Tensor, actions: EnvActions
+    self,
+    obs_rows: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    stage: torch.Tensor,
+    actions: EnvActions,
+    gene: torch.Tensor | None = None,
   ) -> torch.Tensor:
     """[B] log-probability of `actions` (each state's stage part, [B, L, ...]) per state."""
     out = obs_rows.new_zeros(stage.shape)
-    for s, rows, dist in self._stage_distributions(obs_rows, index, valid, stage):
+    for s, rows, dist in self._stage_distributions(obs_rows, index, valid, stage, gene):
       out[rows] = _valid_sum(dist.log_prob(_stage_action(actions, s)[rows]), valid[rows])
     return out
 
   def entropy(
-    self, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, stage: torch.Tensor
+    self,
+    obs_rows: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    stage: torch.Tensor,
+    gene: torch.Tensor | None = None,
   ) -> torch.Tensor:
     """[B] entropy of each state's stage distribution, summed like the log-probability."""
     out = obs_rows.new_zeros(stage.shape)
-    for _, rows, dist in self._stage_distributions(obs_rows, index, valid, stage):
+    for _, rows, dist in self._stage_distributions(obs_rows, index, valid, stage, gene):
       out[rows] = _valid_sum(dist.entropy(), valid[rows])
     return out
 
@@ -144,6 +207,7 @@ class BodyGenPolicy(nn.Module):
     valid: torch.Tensor,
     stage: torch.Tensor,
     deterministic: bool = False,
+    gene: torch.Tensor | None = None,
   ) -> tuple[EnvActions, torch.Tensor]:
     """Actions of each state's stage and their [B] log-probability, evaluating each stage on its own states only.
 
@@ -157,7 +221,7 @@ class BodyGenPolicy(nn.Module):
       control=obs_rows.new_zeros(b, n),
     )
     log_prob = obs_rows.new_zeros(b)
-    for s, rows, dist in self._stage_distributions(obs_rows, index, valid, stage):
+    for s, rows, dist in self._stage_distributions(obs_rows, index, valid, stage, gene):
       action = _keep(_draw(dist, deterministic), valid[rows])
       _stage_action(actions, s)[rows] = action
       log_prob[rows] = _valid_sum(dist.log_prob(action), valid[rows])
@@ -170,11 +234,12 @@ class BodyGenPolicy(nn.Module):
     valid: torch.Tensor,
     stage: torch.Tensor,
     deterministic: bool = False,
+    gene: torch.Tensor | None = None,
   ) -> tuple[EnvActions, torch.Tensor]:
     """`sample` without a host sync: runs all three stacks on every state and selects by stage (for rollouts)."""
     parts, log_probs = [], []
     for s in STAGES:
-      dist = self.distribution(s, obs_rows, index, valid)
+      dist = self.distribution(s, obs_rows, index, valid, gene)
       action = _keep(_draw(dist, deterministic), valid)
       parts.append(_keep(action, stage == s))
       log_probs.append(_valid_sum(dist.log_prob(action), valid))
@@ -189,23 +254,34 @@ class BodyGenCritic(nn.Module):
   Only the root row's output is used, so the MLP is evaluated on that row alone.
   """
 
-  def __init__(self, spec: TaskSpec):
+  def __init__(self, spec: TaskSpec, genes: GeneConditioning | None = None):
     super().__init__()
-    self.stacks = nn.ModuleList(LimbTransformer(spec.obs_dim) for _ in STAGES)
+    built = [_conditioned_stack(spec.obs_dim, s, genes) for s in STAGES]
+    self.stacks = nn.ModuleList(stack for stack, _ in built)
+    self.ada = nn.ModuleList(ada if ada is not None else nn.Identity() for _, ada in built)
+    self._conditioned = tuple(ada is not None for _, ada in built)
     width = self.stacks[0].width
     self.heads = nn.ModuleList(
       nn.Sequential(nn.Linear(width, 512), nn.Tanh(), nn.Linear(512, 256), nn.Tanh(), _scaled_linear(256, 1))
       for _ in STAGES
     )
 
-  def stage_value(self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """[B] value of every state under `stage`'s network."""
-    root = self.stacks[stage](obs_rows, index, valid)[:, 0]
+  def stage_value(
+    self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, gene: torch.Tensor | None = None
+  ) -> torch.Tensor:
+    """[B] value of every state under `stage`'s network (`gene` [B, g] when it is gene-conditioned)."""
+    cond = _condition(self, stage, gene, index)
+    root = self.stacks[stage](obs_rows, index, valid, cond)[:, 0]
     return self.heads[stage](root).squeeze(-1)
 
   def forward(
-    self, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, stage: torch.Tensor
+    self,
+    obs_rows: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    stage: torch.Tensor,
+    gene: torch.Tensor | None = None,
   ) -> torch.Tensor:
     """[B] value of each state under its own stage's network; all stages run on all states (no host sync)."""
-    values = torch.stack([self.stage_value(s, obs_rows, index, valid) for s in STAGES], dim=-1)
+    values = torch.stack([self.stage_value(s, obs_rows, index, valid, gene) for s in STAGES], dim=-1)
     return values.gather(-1, stage[:, None]).squeeze(-1)
