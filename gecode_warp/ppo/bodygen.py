@@ -19,7 +19,7 @@ import torch
 
 from ..config import PPOConfig
 from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, CoDesignEnv, EnvActions
-from ..policies import BodyGenCritic, BodyGenPolicy
+from ..policies import BodyGenCritic, BodyGenPolicy, GeneConditioning
 from .normalizer import ObservationNorm, ReturnScale
 from .returns import DesignReturns, control_gae
 
@@ -38,6 +38,7 @@ class Batch:
   attributes: torch.Tensor  # [M, L, 5]
   control: torch.Tensor  # [M, L]
   log_prob: torch.Tensor  # [M]
+  gene: torch.Tensor  # [M, g] Morphogene conditioning each state (g = 0 for BodyGen)
   advantage: torch.Tensor  # [M]
   target: torch.Tensor  # [M] scaled value target
   valid: torch.Tensor  # [M] bool
@@ -57,11 +58,13 @@ class BodyGenPPO:
     cfg: PPO settings; the horizon is ceil(cfg.batch / num_worlds).
   """
 
-  def __init__(self, env: CoDesignEnv, cfg: PPOConfig):
+  def __init__(self, env: CoDesignEnv, cfg: PPOConfig, genes: GeneConditioning | None = None):
     self.env, self.cfg = env, cfg
     spec, dev = env.spec, env.device
-    self.policy = BodyGenPolicy(spec).to(dev)
-    self.critic = BodyGenCritic(spec).to(dev)
+    self.gene_dim = genes.gene_dim if genes is not None else 0
+    critic_genes = None if genes is None else GeneConditioning(genes.gene_dim, direct=genes.direct)
+    self.policy = BodyGenPolicy(spec, genes).to(dev)
+    self.critic = BodyGenCritic(spec, critic_genes).to(dev)
     self.obs_norm = ObservationNorm(spec.obs_dim).to(dev)
     self.design_scale = ReturnScale().to(dev)
     self.control_scale = ReturnScale().to(dev)
@@ -80,7 +83,9 @@ class BodyGenPPO:
     def z(shape, dtype):
       return torch.zeros(shape, dtype=dtype, device=dev)
 
+    g = self.gene_dim
     self.store = {
+      "gene": z((H + 1, n, g), f32),
       "rows": z((H + 1, n, L, D), f32),
       "valid_rows": z((H + 1, n, L), b),
       "index": z((H + 1, n, L), i64),
@@ -97,6 +102,7 @@ class BodyGenPPO:
       "done": z((H, n), b),
     }
     fields = {
+      "gene": ((g,), f32),
       "rows": ((L, D), f32),
       "valid_rows": ((L,), b),
       "index": ((L,), i64),
@@ -116,11 +122,29 @@ class BodyGenPPO:
     s["index"][t].copy_(obs.limb_index)
     s["stage"][t].copy_(obs.stage)
 
-  def act(self, obs, deterministic: bool = False) -> tuple[EnvActions, torch.Tensor]:
+  def _g(self, gene: torch.Tensor) -> torch.Tensor | None:
+    """The gene argument of the networks: None when nothing is gene-conditioned."""
+    return gene if self.gene_dim else None
+
+  def current_gene(self) -> torch.Tensor:
+    """[N, g] Morphogene of each world's running episode (g = 0: BodyGen)."""
+    return torch.zeros(self.env.num_worlds, 0, device=self.env.device)
+
+  def after_step(self, t: int, info: dict) -> None:
+    """Hook after env step t of a rollout (GeCode: codes, proximity bonus, episode records)."""
+
+  def episode_target(self, info: dict) -> torch.Tensor:
+    """[N] Monte-Carlo target of the design states of episodes that ended: their return."""
+    return info["episode_return"]
+
+  def act(self, obs, deterministic: bool = False, gene: torch.Tensor | None = None) -> tuple[EnvActions, torch.Tensor]:
     """Actions and [N] log-probabilities for the env's current observation (no host sync)."""
+    gene = self.current_gene() if gene is None else gene
     with torch.no_grad():
       rows = self.obs_norm(obs.limb_obs)
-      return self.policy.sample_all_stages(rows, obs.limb_index, obs.limb_valid, obs.stage, deterministic)
+      return self.policy.sample_all_stages(
+        rows, obs.limb_index, obs.limb_valid, obs.stage, deterministic, gene=self._g(gene)
+      )
 
   def collect(self) -> dict[str, torch.Tensor]:
     """One rollout of `horizon` steps; returns device scalars of the episodes that ended in it."""
@@ -129,7 +153,9 @@ class BodyGenPPO:
     obs = env.obs
     for t in range(self.horizon):
       self._put_obs(t, obs)
-      actions, log_prob = self.act(obs)
+      gene = self.current_gene()
+      s["gene"][t].copy_(gene)
+      actions, log_prob = self.act(obs, gene=gene)
       s["topology"][t].copy_(actions.topology)
       s["attributes"][t].copy_(actions.attributes)
       s["control"][t].copy_(actions.control)
@@ -148,6 +174,7 @@ class BodyGenPPO:
           "attributes": actions.attributes,
           "control": actions.control,
           "log_prob": log_prob,
+          "gene": gene,
         },
       )
       obs, reward, terminated, truncated, info = env.step(actions)
@@ -159,20 +186,22 @@ class BodyGenPPO:
       s["final_rows"][t].copy_(final.limb_obs)
       s["final_valid"][t].copy_(final.limb_valid)
       s["final_index"][t].copy_(final.limb_index)
-      self.design.finish(done, info["episode_return"])
+      self.after_step(t, info)
+      self.design.finish(done, self.episode_target(info))
       w = done.float()
       stats["episodes"] += w.sum()
       stats["return_sum"] += (w * info["episode_return"]).sum()
       stats["length_sum"] += (w * info["episode_length"].float()).sum()
       stats["limb_sum"] += (w * final.limb_valid.sum(1).float()).sum()
     self._put_obs(self.horizon, obs)
+    s["gene"][self.horizon].copy_(self.current_gene())
     return stats
 
   # ------------------------------------------------------------------------------------ update
-  def _values(self, rows, index, valid, stage) -> torch.Tensor:
+  def _values(self, rows, index, valid, stage, gene) -> torch.Tensor:
     """Critic values in return units ([M]), each state scaled by its stage's tracker."""
     with torch.no_grad():
-      v = self.critic(self.obs_norm(rows), index, valid, stage)
+      v = self.critic(self.obs_norm(rows), index, valid, stage, self._g(gene))
     sigma = torch.where(stage == STAGE_CONTROL, self.control_scale.std, self.design_scale.std).float()
     return v * (sigma + 1e-8)
 
@@ -189,21 +218,18 @@ class BodyGenPPO:
     )
     self.obs_norm.update(rows_all.flatten(0, 1), row_keep.flatten())
     flat = lambda k: s[k].flatten(0, 1)  # noqa: E731
-    value = self._values(
-      flat("rows")[: H * n], flat("index")[: H * n], flat("valid_rows")[: H * n], flat("stage")[: H * n]
-    ).view(H, n)
-    after = self._values(
-      s["rows"][1:].flatten(0, 1),
-      s["index"][1:].flatten(0, 1),
-      s["valid_rows"][1:].flatten(0, 1),
-      s["stage"][1:].flatten(0, 1),
-    ).view(H, n)
+    now = lambda k: s[k][:H].flatten(0, 1)  # noqa: E731
+    nxt = lambda k: s[k][1:].flatten(0, 1)  # noqa: E731
+    value = self._values(now("rows"), now("index"), now("valid_rows"), now("stage"), now("gene")).view(H, n)
+    after = self._values(nxt("rows"), nxt("index"), nxt("valid_rows"), nxt("stage"), nxt("gene")).view(H, n)
     control = torch.full((H * n,), STAGE_CONTROL, dtype=torch.int64, device=value.device)
-    at_final = self._values(flat("final_rows"), flat("final_index"), flat("final_valid"), control).view(H, n)
+    at_final = self._values(  # a finished episode's last state, under that episode's gene
+      flat("final_rows"), flat("final_index"), flat("final_valid"), control, now("gene")
+    ).view(H, n)
     next_value = torch.where(s["done"], at_final, after)
     adv, target = control_gae(s["reward"], value, next_value, s["terminated"], s["done"], cfg.gamma, cfg.gae_lambda)
     adv, target = adv.flatten(), target.flatten()
-    design_value = self._values(ready["rows"], ready["index"], ready["valid_rows"], ready["stage"])
+    design_value = self._values(ready["rows"], ready["index"], ready["valid_rows"], ready["stage"], ready["gene"])
     design_adv = design_target - design_value
     # return trackers, then targets in units of the updated std; advantages standardised per kind
     self.control_scale.update(target, control_valid)
@@ -213,10 +239,11 @@ class BodyGenPPO:
     adv = _standardise(adv, control_valid)
     design_adv = _standardise(design_adv, design_valid)
     return Batch(
-      rows=torch.cat([flat("rows")[: H * n], ready["rows"]]),
-      valid_rows=torch.cat([flat("valid_rows")[: H * n], ready["valid_rows"]]),
-      index=torch.cat([flat("index")[: H * n], ready["index"]]),
-      stage=torch.cat([flat("stage")[: H * n], ready["stage"]]),
+      rows=torch.cat([now("rows"), ready["rows"]]),
+      valid_rows=torch.cat([now("valid_rows"), ready["valid_rows"]]),
+      index=torch.cat([now("index"), ready["index"]]),
+      stage=torch.cat([now("stage"), ready["stage"]]),
+      gene=torch.cat([now("gene"), ready["gene"]]),
       topology=torch.cat([flat("topology"), ready["topology"]]),
       attributes=torch.cat([flat("attributes"), ready["attributes"]]),
       control=torch.cat([flat("control"), ready["control"]]),
@@ -252,7 +279,12 @@ class BodyGenPPO:
 
   def _critic_step(self, mb: Batch, parts) -> None:
     rows = self.obs_norm(mb.rows)
-    pred = torch.cat([self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b]) for st, a, b in parts])
+    pred = torch.cat(
+      [
+        self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]))
+        for st, a, b in parts
+      ]
+    )
     loss = (pred - mb.target).pow(2).mean()
     self.value_opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -266,7 +298,9 @@ class BodyGenPPO:
     log_probs, entropies = [], []
     for st, a, b in parts:
       part = (actions.topology, actions.attributes, actions.control)[st][a:b]
-      lp, ent = self.policy.stage_log_prob(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], part)
+      lp, ent = self.policy.stage_log_prob(
+        st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], part, self._g(mb.gene[a:b])
+      )
       log_probs.append(lp)
       entropies.append(ent)
     ratio = (torch.cat(log_probs) - mb.log_prob).exp()
