@@ -29,11 +29,28 @@ class PPOConfig:
 
 
 @dataclass(kw_only=True)
+class GeCodeConfig:
+  """GeCode's Morphogene settings [13.6] and the paper's ablations."""
+
+  encoder: str | None = _help("frozen RAE encoder of the task (python -m gecode_warp.rae writes it)", default=None)
+  num_genes: int = _help("initial Morphogene count N_G", default=5)
+  tau_sim: float = _help("cosine similarity threshold of a hit", default=0.4)
+  lambda_hit: float = _help("proximity reward of a hit", default=1000.0)
+  eta: float = _help("Morphogene update rate", default=0.1)
+  min_hits: int = _help("minimum hits per epoch to keep an anchor (H_min)", default=5)
+  top_n: int = _help("returns averaged for the sampling distribution (N_top)", default=5)
+  gene2body: bool = _help("condition the design policy on the Morphogene", default=True)
+  gene2brain: bool = _help("condition the control policy on the Morphogene", default=True)
+  direct_concat: bool = _help("ablation: concatenate the Morphogene itself instead of AdaConcat", default=False)
+  gene_update: bool = _help("move and eliminate anchors every epoch", default=True)
+
+
+@dataclass(kw_only=True)
 class TrainConfig:
   """One co-design training run."""
 
   task: str = _help("task name (crawler, stepper, ..., walker-hard)", default="crawler")
-  algo: Literal["bodygen"] = _help("learning algorithm", default="bodygen")
+  algo: Literal["bodygen", "gecode"] = _help("learning algorithm (gecode needs --gecode.encoder)", default="bodygen")
   num_worlds: int | None = _help("parallel worlds (default: 4096 on CUDA, 16 on CPU)", default=None)
   device: str | None = _help("torch device (default: cuda if available, else cpu)", default=None)
   seed: int = _help("random seed", default=0)
@@ -45,3 +62,4 @@ class TrainConfig:
   eval: str | None = _help("evaluate this checkpoint deterministically instead of training", default=None)
   eval_episodes: int = _help("episodes per deterministic evaluation", default=64)
   ppo: PPOConfig = field(default_factory=PPOConfig)
+  gecode: GeCodeConfig = field(default_factory=GeCodeConfig)

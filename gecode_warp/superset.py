@@ -195,25 +195,6 @@ class SupersetModel:
     """Zero-copy torch view of a batched model field (e.g. 'body_mass' -> [N, nbody])."""
     return self._main[field]
 
-  def morphology_vector(self, state: DesignState) -> torch.Tensor:
-    """[N, S, 12] float32 per-slot morphology M^vec read from the model rows [13.1, 13.7].
-
-    Columns: body_pos (3, parent frame), body_iquat (4), body_ipos (3), capsule radius (1) and
-    the gear latent (1); rows of absent slots are 0 (the presence mask is `state.slot_active`).
-    """
-    b, g = self.body_of_slot, self.geom_of_slot
-    vec = torch.cat(
-      [
-        self._main["body_pos"][:, b],
-        self._main["body_iquat"][:, b],
-        self._main["body_ipos"][:, b],
-        self._main["geom_size"][:, g, :1],
-        state.latent[..., 2:3].float(),
-      ],
-      -1,
-    )
-    return torch.where(state.slot_active[..., None], vec, 0.0)
-
   def write(self, state: DesignState, worlds: torch.Tensor, *, check: bool = True) -> None:
     """Write the designs of `worlds` into the model, in place, and recompute their constants.
 

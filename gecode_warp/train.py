@@ -21,10 +21,13 @@ import torch
 import warp as wp
 
 from .cli import parse_config
-from .config import PPOConfig, TrainConfig
+from .config import GeCodeConfig, PPOConfig, TrainConfig
 from .env import CoDesignEnv
 from .export import export_mjcf
+from .morphogene.genes import MorphogeneConfig
+from .morphogene.rae import load_encoder
 from .ppo.bodygen import BodyGenPPO
+from .ppo.gecode import GeCodePPO
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -38,6 +41,41 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
   return dataclasses.replace(cfg, device=device, num_worlds=worlds)
 
 
+def _gecode_state(p: BodyGenPPO) -> dict | None:
+  if not isinstance(p, GeCodePPO):
+    return None
+  return {
+    "pool": p.pool.state_dict(),
+    "gene_of_world": p.gene_of_world,
+    "bonus": p.bonus,
+    "code": p.code,
+    "generator": p.generator.get_state(),
+  }
+
+
+def make_learner(env: CoDesignEnv, cfg: TrainConfig) -> BodyGenPPO:
+  """BodyGen's PPO, or GeCode's (which loads the frozen RAE encoder)."""
+  if cfg.algo == "bodygen":
+    return BodyGenPPO(env, cfg.ppo)
+  g = cfg.gecode
+  if g.encoder is None:
+    raise ValueError("--algo gecode needs --gecode.encoder (train one with: python -m gecode_warp.rae --task TASK)")
+  genes = MorphogeneConfig(
+    num_genes=g.num_genes, tau_sim=g.tau_sim, lambda_hit=g.lambda_hit, eta=g.eta, min_hits=g.min_hits, top_n=g.top_n
+  )
+  return GeCodePPO(
+    env,
+    cfg.ppo,
+    load_encoder(g.encoder, env.device),
+    genes,
+    gene2body=g.gene2body,
+    gene2brain=g.gene2brain,
+    direct_concat=g.direct_concat,
+    update_genes=g.gene_update,
+    seed=cfg.seed,
+  )
+
+
 class Trainer:
   """One run: env, learner, logging and checkpoints."""
 
@@ -45,7 +83,7 @@ class Trainer:
     self.cfg = cfg = resolve(cfg)
     torch.manual_seed(cfg.seed)
     self.env = CoDesignEnv(cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed)
-    self.ppo = BodyGenPPO(self.env, cfg.ppo)
+    self.ppo = make_learner(self.env, cfg)
     self.epoch = 0
     self.interactions = 0
     self.run_dir = Path(cfg.run_dir)
@@ -88,6 +126,12 @@ class Trainer:
       p.design.data[k].copy_(v)
     for k in ("filled", "ready", "target"):
       getattr(p.design, k).copy_(buf[k])
+    if isinstance(p, GeCodePPO):
+      g = state["gecode"]
+      p.pool.load_state_dict(g["pool"])
+      for k in ("gene_of_world", "bonus", "code"):
+        getattr(p, k).copy_(g[k])
+      p.generator.set_state(g["generator"])
     torch.set_rng_state(state["rng"]["torch"])
     if "cuda" in state["rng"]:
       torch.cuda.set_rng_state(state["rng"]["cuda"], self.env.device)
@@ -125,6 +169,7 @@ class Trainer:
     while self.epoch < epochs:
       stats = self.ppo.collect()
       losses = self.ppo.update(self.ppo.build_batch())
+      losses.update(self.ppo.end_epoch())
       self.epoch += 1
       self.interactions += per_epoch
       steps_since += per_epoch
@@ -149,7 +194,8 @@ class Trainer:
     print(
       f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s | episodes {int(episodes):6d}"
       f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {losses['policy_loss']:+.4f}"
-      f" | value {losses['value_loss']:.4f}",
+      f" | value {losses['value_loss']:.4f}"
+      + (f" | hits {losses['hit_rate']:.2f} | genes {losses['alive']:.0f}" if "hit_rate" in losses else ""),
       flush=True,
     )
     w = self._writer
@@ -171,10 +217,11 @@ class Trainer:
     returns = torch.full((episodes,), float("nan"), device=env.device)
     designs = env.space.initial(episodes)
     limit = env.spec.num_topology_steps + env.spec.num_attribute_steps + env.spec.max_control_steps
+    gene = self.ppo.eval_gene(episodes)
     for step in range(limit):
       if step % 50 == 0 and not returns.isnan().any():  # every world finished one episode (a host check)
         break
-      actions, _ = self.ppo.act(obs, deterministic=True)
+      actions, _ = self.ppo.act(obs, deterministic=True, gene=gene)
       obs, _, _, _, info = env.step(actions)
       committed = info["design_committed"] & returns.isnan()
       keep = committed[:, None]
@@ -194,8 +241,8 @@ class Trainer:
 def _saved_config(state: dict, **changes) -> TrainConfig:
   """The TrainConfig stored in a checkpoint, with `changes` applied."""
   saved = dict(state["config"])
-  ppo = PPOConfig(**saved.pop("ppo"))
-  return dataclasses.replace(TrainConfig(**saved, ppo=ppo), **changes)
+  nested = {"ppo": PPOConfig(**saved.pop("ppo")), "gecode": GeCodeConfig(**saved.pop("gecode"))}
+  return dataclasses.replace(TrainConfig(**saved, **nested), **changes)
 
 
 def main(argv: list[str] | None = None) -> None:

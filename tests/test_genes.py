@@ -86,3 +86,12 @@ def test_cosine_uses_each_episodes_own_gene():
   out = pool.update(torch.tensor([1]), torch.tensor([[1.0, 0.0]]), torch.tensor([3.0]), torch.tensor([True]))
   assert out["hits"].tolist() == [0, 0]
   assert F.cosine_similarity(pool.genes[1:], torch.tensor([[0.0, 1.0]])).item() == 1.0
+
+
+def test_an_epoch_without_finished_episodes_changes_nothing():
+  cfg = MorphogeneConfig(num_genes=3)
+  pool = MorphogenePool(torch.eye(3)[:, :2] + 0.1, cfg)
+  before = {k: v.clone() for k, v in pool.state_dict().items()}
+  pool.update(torch.zeros(4, dtype=torch.long), torch.ones(4, 2), torch.ones(4), torch.zeros(4, dtype=torch.bool))
+  for k, v in pool.state_dict().items():
+    assert torch.equal(v, before[k])

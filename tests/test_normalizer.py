@@ -25,6 +25,11 @@ def test_return_scale_divides_by_std_only():
   scale = ReturnScale()
   g = torch.tensor([1.0, 2.0, 3.0, 10.0])
   scale.update(g)
-  std = np.std(g.numpy())
+  m, v = g.double().mean().item(), g.double().var(unbiased=False).item()
+  # the prior (one observation, mean 0, variance 1) pooled with the batch of 4
+  std = np.sqrt((1.0 + 4 * v + 4 / 5 * m**2) / 5)
   torch.testing.assert_close(scale.scale(g), g / (std + 1e-8))
   torch.testing.assert_close(scale.unscale(scale.scale(g)), g)
+  identical = ReturnScale()
+  identical.update(torch.full((6,), 1000.0))
+  assert identical.std.item() > 100.0  # a few identical targets do not collapse the scale

@@ -313,18 +313,3 @@ def test_masked_commit_equals_indexed_write():
   assert torch.equal(by_mask.geom_active, by_index.geom_active)
   assert int(by_mask._pending.sum()) == 0
 
-
-def test_morphology_vector():
-  space, state = designs("crawler", 3, seed=4)
-  sm = SupersetModel(space, 3)
-  sm.write(state, torch.arange(3))
-  vec = sm.morphology_vector(state)
-  assert vec.shape == (3, 29, 12) and vec.dtype == torch.float32
-  assert (vec[~state.slot_active] == 0).all()
-  native = mujoco.MjModel.from_xml_string(export_mjcf(space, state, 1))
-  for s in torch.nonzero(state.slot_active[1]).flatten().tolist():
-    body = native.body(space.tree.names[s]).id
-    np.testing.assert_allclose(vec[1, s, :3].numpy(), native.body_pos[body], atol=1e-6)
-    np.testing.assert_allclose(
-      vec[1, s, 10].item(), native.geom_size[native.geom(f"{space.tree.names[s]}_geom").id, 0], rtol=1e-6
-    )

@@ -104,7 +104,7 @@ class MorphogenePool(nn.Module):
       gene_index: [K] int64 anchor each episode was conditioned on.
       codes: [K, g] encoder codes of the episodes' final designs.
       returns: [K] task returns R (proximity bonus excluded).
-      valid: [K] bool, the entries that are finished episodes of this epoch.
+      valid: [K] bool, the entries that are finished episodes of this epoch (none: nothing changes).
     Returns:
       device tensors: hits [N_G], eliminated [N_G] bool, beta [N_G], q [N_G].
     """
@@ -134,8 +134,10 @@ class MorphogenePool(nn.Module):
     rank = torch.where(self.alive, counts.float() * 1e12 + q.clamp(-1e11, 1e11), -math.inf)
     fallback = torch.zeros_like(keep).scatter_(0, rank.argmax().reshape(1), True)
     keep = torch.where(keep.any(), keep, fallback)
+    # an epoch in which no episode finished carries no evidence: keep the pool as it is
+    keep = torch.where(valid.any(), keep, self.alive)
     eliminated = self.alive & ~keep
-    self.alive.copy_(keep)
     logits = torch.where(keep, q / cfg.temperature, -math.inf)
-    self.probs.copy_(torch.softmax(logits, 0))
+    self.probs.copy_(torch.where(valid.any(), torch.softmax(logits, 0), self.probs))
+    self.alive.copy_(keep)
     return {"hits": counts, "eliminated": eliminated, "beta": torch.where(has, beta, 0.0), "q": q}

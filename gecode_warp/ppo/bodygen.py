@@ -130,12 +130,18 @@ class BodyGenPPO:
     """[N, g] Morphogene of each world's running episode (g = 0: BodyGen)."""
     return torch.zeros(self.env.num_worlds, 0, device=self.env.device)
 
-  def after_step(self, t: int, info: dict) -> None:
-    """Hook after env step t of a rollout (GeCode: codes, proximity bonus, episode records)."""
+  def eval_gene(self, n: int) -> torch.Tensor:
+    """[n, g] Morphogene of deterministic evaluation episodes (g = 0: BodyGen)."""
+    return torch.zeros(n, 0, device=self.env.device)
 
-  def episode_target(self, info: dict) -> torch.Tensor:
-    """[N] Monte-Carlo target of the design states of episodes that ended: their return."""
+  def after_step(self, t: int, info: dict) -> torch.Tensor:
+    """Hook after env step t of a rollout; returns the [N] Monte-Carlo target of the design states
+    of episodes that ended there (BodyGen: their return; GeCode adds the proximity bonus)."""
     return info["episode_return"]
+
+  def end_epoch(self) -> dict[str, torch.Tensor]:
+    """Hook after each update; device scalars to log (GeCode: the Morphogene update)."""
+    return {}
 
   def act(self, obs, deterministic: bool = False, gene: torch.Tensor | None = None) -> tuple[EnvActions, torch.Tensor]:
     """Actions and [N] log-probabilities for the env's current observation (no host sync)."""
@@ -186,8 +192,7 @@ class BodyGenPPO:
       s["final_rows"][t].copy_(final.limb_obs)
       s["final_valid"][t].copy_(final.limb_valid)
       s["final_index"][t].copy_(final.limb_index)
-      self.after_step(t, info)
-      self.design.finish(done, self.episode_target(info))
+      self.design.finish(done, self.after_step(t, info))
       w = done.float()
       stats["episodes"] += w.sum()
       stats["return_sum"] += (w * info["episode_return"]).sum()

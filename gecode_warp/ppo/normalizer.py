@@ -57,10 +57,15 @@ class ObservationNorm(_RunningMoments):
 
 
 class ReturnScale(_RunningMoments):
-  """Scalar return tracker: `scale(g) = g / std`, `unscale(v) = v * std`."""
+  """Scalar return tracker: `scale(g) = g / std`, `unscale(v) = v * std`.
+
+  It starts from a prior of one observation with variance 1, so a first epoch with a handful of
+  identical targets (a few finished episodes) cannot drive std to 0 and the targets to infinity.
+  """
 
   def __init__(self):
     super().__init__(())
+    self.count.fill_(1.0)
 
   def scale(self, g: torch.Tensor) -> torch.Tensor:
     return g / (self.std.to(g.dtype) + EPS)

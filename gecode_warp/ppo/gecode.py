@@ -1,0 +1,115 @@
+"""GeCode: Morphogene-driven co-design on top of BodyGen's PPO [13.3-13.5].
+
+Each episode draws one Morphogene index from the pool's sampling distribution when it starts
+and keeps it for the whole episode; the gene conditions the design and control stacks (and the
+critic) through AdaConcat. When a world commits its design, the frozen RAE encoder codes it and
+the proximity bonus lambda_hit * 1[cos(z, G) >= tau_sim] is added to the Monte-Carlo return of
+that episode's design states (not to control advantages). After every epoch the pool moves its
+anchors with the episodes that finished in it (hits, local/global best, adaptive beta,
+elimination, softmax sampling). All of it runs on the device without host synchronisation.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..config import PPOConfig
+from ..env import CoDesignEnv
+from ..morphogene.data import morphology_vectors
+from ..morphogene.genes import MorphogeneConfig, MorphogenePool, proximity_reward
+from ..morphogene.rae import MorphologyEncoder
+from ..policies import GeneConditioning
+from .bodygen import BodyGenPPO
+
+
+class GeCodePPO(BodyGenPPO):
+  """BodyGenPPO with a Morphogene pool.
+
+  Args:
+    env, cfg: as for `BodyGenPPO`.
+    encoder: the frozen RAE encoder of the task (`load_encoder`).
+    genes: pool hyper-parameters.
+    gene2body / gene2brain: condition the design / control stacks (ablations turn one off).
+    direct_concat: Direct-Concat ablation instead of AdaConcat.
+    update_genes: move and eliminate anchors each epoch (off: the `--no-gene-update` ablation).
+    seed: seed of the anchor draws.
+  """
+
+  def __init__(
+    self,
+    env: CoDesignEnv,
+    cfg: PPOConfig,
+    encoder: MorphologyEncoder,
+    genes: MorphogeneConfig,
+    *,
+    gene2body: bool = True,
+    gene2brain: bool = True,
+    direct_concat: bool = False,
+    update_genes: bool = True,
+    seed: int = 0,
+  ):
+    if encoder.task != env.spec.name:
+      raise ValueError(f"the encoder was trained on {encoder.task!r}, the env runs {env.spec.name!r}")
+    stages = (0, 1) * gene2body + (2,) * gene2brain
+    code_dim = encoder.config.code_dim
+    super().__init__(env, cfg, GeneConditioning(code_dim, stages=tuple(stages), direct=direct_concat))
+    self.encoder, self.gene_cfg, self.update_genes = encoder, genes, update_genes
+    dev, n, H = env.device, env.num_worlds, self.horizon
+    self.generator = torch.Generator(device=dev).manual_seed(seed)
+    initial = self.encode(env.space.random(genes.num_genes, self.generator))  # anchors from the latent space
+    self.pool = MorphogenePool(initial, genes).to(dev)
+    self.gene_of_world = self.pool.sample(n, self.generator)
+    self.bonus = torch.zeros(n, device=dev)
+    self.code = torch.zeros(n, code_dim, device=dev)
+    self.episodes = {
+      "gene": torch.zeros(H, n, dtype=torch.int64, device=dev),
+      "code": torch.zeros(H, n, code_dim, device=dev),
+      "return": torch.zeros(H, n, device=dev),
+      "done": torch.zeros(H, n, dtype=torch.bool, device=dev),
+      "hit": torch.zeros(H, n, device=dev),
+    }
+
+  def encode(self, state) -> torch.Tensor:
+    """[N, g] RAE codes of designs."""
+    vec, presence = morphology_vectors(self.env.space, state)
+    return self.encoder(vec, presence)
+
+  def current_gene(self) -> torch.Tensor:
+    return self.pool.genes[self.gene_of_world]
+
+  def eval_gene(self, n: int) -> torch.Tensor:
+    """Deterministic evaluation uses the anchor with the largest sampling probability."""
+    return self.pool.genes[self.pool.probs.argmax()].expand(n, -1)
+
+  def after_step(self, t: int, info: dict) -> torch.Tensor:
+    committed, done = info["design_committed"], info["episode_done"]
+    code = self.encode(self.env.design)
+    gene = self.pool.genes[self.gene_of_world]
+    self.code.copy_(torch.where(committed[:, None], code, self.code))
+    self.bonus.copy_(torch.where(committed, proximity_reward(code, gene, self.gene_cfg), self.bonus))
+    ep = self.episodes
+    ep["gene"][t].copy_(self.gene_of_world)
+    ep["code"][t].copy_(self.code)
+    ep["return"][t].copy_(info["episode_return"])
+    ep["done"][t].copy_(done)
+    ep["hit"][t].copy_(self.bonus / self.gene_cfg.lambda_hit)
+    target = info["episode_return"] + self.bonus
+    # new episodes of finished worlds draw their Morphogene now
+    self.gene_of_world.copy_(
+      torch.where(done, self.pool.sample(self.env.num_worlds, self.generator), self.gene_of_world)
+    )
+    self.bonus.copy_(torch.where(done, 0.0, self.bonus))
+    return target
+
+  def end_epoch(self) -> dict[str, torch.Tensor]:
+    """The Morphogene update from this epoch's finished episodes; device scalars/tensors for logging."""
+    ep = self.episodes
+    done = ep["done"].flatten()
+    hit_rate = (ep["hit"].flatten() * done).sum() / done.sum().clamp_min(1)
+    out = {"hit_rate": hit_rate}
+    if self.update_genes:
+      stats = self.pool.update(ep["gene"].flatten(), ep["code"].flatten(0, 1), ep["return"].flatten(), done)
+      out["eliminated"] = stats["eliminated"].sum().float()
+    out["alive"] = self.pool.alive.sum().float()
+    out["p_max"] = self.pool.probs.max()
+    return out
