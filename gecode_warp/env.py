@@ -48,7 +48,7 @@ from .kernels.env_terms import (
   make_observation_kernel,
   make_reward_kernel,
 )
-from .superset import SupersetModel
+from .superset import DERIVED_FIELDS, DESIGN_FIELDS, SupersetModel
 from .tasks import TaskSpec, get_task
 
 STAGE_TOPOLOGY, STAGE_ATTRIBUTE, STAGE_CONTROL = 0, 1, 2
@@ -377,6 +377,8 @@ class CoDesignEnv:
       "latent": d.latent,
       "birth": d.birth,
       "next_birth": d.next_birth,
+      "geom_active": self.sim.geom_active,
+      **{f"model.{f}": self.sim.view(f) for f in DESIGN_FIELDS + DERIVED_FIELDS},
     }
 
   def state_dict(self) -> dict[str, torch.Tensor]:
@@ -386,7 +388,7 @@ class CoDesignEnv:
     return out
 
   def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-    """Restore `state_dict()`: designs are re-committed to the model and observations recomputed."""
+    """Restore `state_dict()`, the per-world model rows included; observations are recomputed."""
     targets = self._state_tensors()
     missing = sorted(set(targets) - set(state))
     if missing:
@@ -398,7 +400,6 @@ class CoDesignEnv:
       for k, t in targets.items():
         t.copy_(state[k])
       self._generator.set_state(state["generator"])
-      self.sim.commit(self.design, torch.ones(self.num_worlds, dtype=torch.bool, device=self.device))
       self._observe()
 
   # -------------------------------------------------------------------------------- internals

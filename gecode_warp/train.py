@@ -114,6 +114,7 @@ class Trainer:
         "ready": p.design.ready,
         "target": p.design.target,
       },
+      "gecode": _gecode_state(p),
     }
 
   def load_state_dict(self, state: dict) -> None:
@@ -198,6 +199,17 @@ class Trainer:
       + (f" | hits {losses['hit_rate']:.2f} | genes {losses['alive']:.0f}" if "hit_rate" in losses else ""),
       flush=True,
     )
+    if isinstance(self.ppo, GeCodePPO):  # anchor trajectories (for PCA plots), sampling distribution, survivors
+      pool = self.ppo.pool
+      record = {
+        "epoch": self.epoch,
+        "interactions": self.interactions,
+        "genes": pool.genes.cpu().tolist(),
+        "p": pool.probs.cpu().tolist(),
+        "alive": pool.alive.cpu().tolist(),
+      }
+      with open(self.run_dir / "genes.jsonl", "a") as f:
+        f.write(json.dumps(record) + "\n")
     w = self._writer
     for k, v in {
       "episode/return": ret,

@@ -312,4 +312,3 @@ def test_masked_commit_equals_indexed_write():
     torch.testing.assert_close(by_mask.view(f), by_index.view(f), rtol=0, atol=0)
   assert torch.equal(by_mask.geom_active, by_index.geom_active)
   assert int(by_mask._pending.sum()) == 0
-

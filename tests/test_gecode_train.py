@@ -1,0 +1,105 @@
+"""A short GeCode run: RAE encoder, Morphogene-conditioned training, anchor logs, exact resume."""
+
+import json
+
+import pytest
+import torch
+
+from gecode_warp.rae import main as rae_main
+from gecode_warp.train import CHECKPOINT
+from gecode_warp.train import main as train_main
+
+
+@pytest.fixture(scope="module")
+def encoder(tmp_path_factory):
+  out = tmp_path_factory.mktemp("rae")
+  rae_main(
+    [
+      "--task",
+      "cheetah",
+      "--epochs",
+      "2",
+      "--dataset-size",
+      "2000",
+      "--batch",
+      "256",
+      "--eval-size",
+      "200",
+      "--spearman-pairs",
+      "200",
+      "--out",
+      str(out),
+    ]
+  )
+  return out / "encoder.pt"
+
+
+def args(encoder, run, interactions):
+  return [
+    "--algo",
+    "gecode",
+    "--gecode.encoder",
+    str(encoder),
+    "--task",
+    "cheetah",
+    "--num-worlds",
+    "6",
+    "--ppo.batch",
+    "60",
+    "--ppo.minibatch",
+    "32",
+    "--ppo.passes",
+    "2",
+    "--seed",
+    "2",
+    "--gecode.min-hits",
+    "1",
+    "--interactions",
+    str(interactions),
+    "--run-dir",
+    str(run),
+  ]
+
+
+def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
+  straight, split = tmp_path / "straight", tmp_path / "split"
+  train_main(args(encoder, straight, 360))
+  out = capsys.readouterr().out
+  assert "hits" in out and "genes" in out
+  records = [json.loads(line) for line in (straight / "genes.jsonl").read_text().splitlines()]
+  assert len(records) == 6 and len(records[0]["genes"]) == 5 and abs(sum(records[-1]["p"]) - 1) < 1e-5
+  assert records[0]["genes"] != records[-1]["genes"]  # the anchors moved
+  final = torch.load(straight / CHECKPOINT, weights_only=False)
+  train_main(args(encoder, split, 180))
+  state = torch.load(split / CHECKPOINT, weights_only=False)
+  state["config"]["interactions"] = 360
+  torch.save(state, split / CHECKPOINT)
+  train_main(["--resume", str(split)])
+  resumed = torch.load(split / CHECKPOINT, weights_only=False)
+  for k, v in final["policy"].items():
+    torch.testing.assert_close(resumed["policy"][k], v, rtol=0, atol=0)
+  torch.testing.assert_close(resumed["gecode"]["pool"]["genes"], final["gecode"]["pool"]["genes"], rtol=0, atol=0)
+
+
+def test_ablation_flags_and_missing_encoder(encoder, tmp_path):
+  run = tmp_path / "abl"
+  train_main(args(encoder, run, 60) + ["--no-gecode.gene2body", "--gecode.direct-concat", "--no-gecode.gene-update"])
+  state = torch.load(run / CHECKPOINT, weights_only=False)
+  assert not any(k.startswith("ada.0") or k.startswith("ada.1") for k in state["policy"])
+  with pytest.raises(ValueError, match="needs --gecode.encoder"):
+    train_main(
+      [
+        "--algo",
+        "gecode",
+        "--task",
+        "cheetah",
+        "--num-worlds",
+        "4",
+        "--ppo.batch",
+        "40",
+        "--ppo.minibatch",
+        "8",
+        "--run-dir",
+        str(tmp_path / "x"),
+      ]
+    )
