@@ -207,6 +207,7 @@ class Trainer:
         "genes": pool.genes.cpu().tolist(),
         "p": pool.probs.cpu().tolist(),
         "alive": pool.alive.cpu().tolist(),
+        "adaconcat": self.ppo.adaconcat_diagnostics(),
       }
       with open(self.run_dir / "genes.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")

@@ -69,6 +69,8 @@ def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
   records = [json.loads(line) for line in (straight / "genes.jsonl").read_text().splitlines()]
   assert len(records) == 6 and len(records[0]["genes"]) == 5 and abs(sum(records[-1]["p"]) - 1) < 1e-5
   assert records[0]["genes"] != records[-1]["genes"]  # the anchors moved
+  diag = records[-1]["adaconcat"]
+  assert set(diag) == {"d_limb", "d_mod", "r_between"} and 0.0 <= diag["r_between"] <= 1.0
   final = torch.load(straight / CHECKPOINT, weights_only=False)
   train_main(args(encoder, split, 180))
   state = torch.load(split / CHECKPOINT, weights_only=False)

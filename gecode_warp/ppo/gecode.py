@@ -16,7 +16,7 @@ import torch
 from ..config import PPOConfig
 from ..env import CoDesignEnv
 from ..morphogene.data import morphology_vectors
-from ..morphogene.genes import MorphogeneConfig, MorphogenePool, proximity_reward
+from ..morphogene.genes import MorphogeneConfig, MorphogenePool, adaconcat_diagnostics, proximity_reward
 from ..morphogene.rae import MorphologyEncoder
 from ..policies import GeneConditioning
 from .bodygen import BodyGenPPO
@@ -100,6 +100,23 @@ class GeCodePPO(BodyGenPPO):
     )
     self.bonus.copy_(torch.where(done, 0.0, self.bonus))
     return target
+
+  def adaconcat_diagnostics(self, max_robots: int = 16) -> dict[str, float]:
+    """Mean D_limb, D_mod and R_between [13.8] of the control stack's conditions under the
+    most probable anchor, over up to `max_robots` current robots with >= 2 limbs (host values; logging)."""
+    stage = 2 if self.policy._conditioned[2] else 0
+    if not self.policy._conditioned[stage]:
+      return {}
+    obs = self.env.obs
+    worlds = torch.nonzero(obs.limb_valid.sum(1) >= 2).flatten()[:max_robots].tolist()
+    gene = self.pool.genes[self.pool.probs.argmax()]
+    sums: dict[str, float] = {}
+    with torch.no_grad():
+      for w in worlds:
+        cond = self.policy.ada[stage](gene[None], obs.limb_index[w : w + 1])[0]
+        for k, v in adaconcat_diagnostics(cond, gene, obs.limb_valid[w]).items():
+          sums[k] = sums.get(k, 0.0) + float(v) / len(worlds)
+    return sums
 
   def end_epoch(self) -> dict[str, torch.Tensor]:
     """The Morphogene update from this epoch's finished episodes; device scalars/tensors for logging."""
