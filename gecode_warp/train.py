@@ -113,6 +113,7 @@ class Trainer:
         "filled": p.design.filled,
         "ready": p.design.ready,
         "target": p.design.target,
+        "slot": p.design.slot,
       },
       "gecode": _gecode_state(p),
     }
@@ -125,7 +126,7 @@ class Trainer:
     buf = state["design_returns"]
     for k, v in buf["data"].items():
       p.design.data[k].copy_(v)
-    for k in ("filled", "ready", "target"):
+    for k in ("filled", "ready", "target", "slot"):
       getattr(p.design, k).copy_(buf[k])
     if isinstance(p, GeCodePPO):
       g = state["gecode"]

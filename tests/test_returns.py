@@ -32,7 +32,7 @@ def test_gae_crosses_the_rollout_boundary_with_the_next_value():
 
 
 def test_design_states_wait_for_their_episode_return():
-  buf = DesignReturns(2, 6, {"x": ((), torch.float32)}, "cpu")
+  buf = DesignReturns(2, 6, {"x": ((), torch.float32)}, "cpu", episodes=1)
   both = torch.ones(2, dtype=torch.bool)
   for step in range(6):  # world 0 and 1 run their design stages together
     buf.record(torch.full((2,), step), both, {"x": torch.tensor([float(step), 10.0 + step])})
@@ -47,3 +47,20 @@ def test_design_states_wait_for_their_episode_return():
   buf.finish(torch.tensor([True, False]), torch.tensor([-3.0, 0.0]))
   _, target, valid = buf.take_ready()
   assert valid.tolist() == [True] * 6 + [False] * 6 and target[:6].tolist() == [-3.0] * 6
+
+
+def test_two_short_episodes_of_one_world_in_one_rollout_are_both_kept():
+  buf = DesignReturns(1, 2, {"x": ((), torch.float32)}, "cpu", episodes=3)
+  one = torch.ones(1, dtype=torch.bool)
+  for episode, ret in ((0, 5.0), (1, 7.0)):
+    for step in range(2):
+      buf.record(torch.tensor([step]), one, {"x": torch.tensor([10.0 * episode + step])})
+    buf.finish(one, torch.tensor([ret]))
+  buf.record(torch.tensor([0]), one, {"x": torch.tensor([99.0])})  # a third episode starts, not finished
+  data, target, valid = buf.take_ready()
+  assert sorted(zip(data["x"][valid].tolist(), target[valid].tolist(), strict=True)) == [
+    (0.0, 5.0),
+    (1.0, 5.0),
+    (10.0, 7.0),
+    (11.0, 7.0),
+  ]

@@ -112,7 +112,10 @@ class BodyGenPPO:
       "control": ((L,), f32),
       "log_prob": ((), f32),
     }
-    self.design = DesignReturns(n, spec.num_topology_steps + spec.num_attribute_steps, fields, dev)
+    design_steps = spec.num_topology_steps + spec.num_attribute_steps
+    # a world finishes at most ceil(H / (design steps + 1)) episodes per rollout, plus the running one
+    episodes = math.ceil(H / (design_steps + 1)) + 1
+    self.design = DesignReturns(n, design_steps, fields, dev, episodes=episodes)
 
   # ------------------------------------------------------------------------------------ rollout
   def _put_obs(self, t: int, obs) -> None:

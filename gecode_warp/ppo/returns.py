@@ -50,18 +50,22 @@ def control_gae(
 
 
 class DesignReturns:
-  """Design transitions of every world's running episode, held until the episode ends.
+  """Design transitions of every world's episodes, held until each episode ends.
 
-  Each world holds up to `num_design_steps` transitions (topology steps then the attribute step)
-  of tensors named in `fields` ({name: (trailing shape, dtype)}). When its episode ends, its
-  transitions become *ready* with target G = the episode's return; `take_ready()` hands out the
-  ready transitions (a fixed-size batch with a validity mask, so nothing syncs with the host).
+  Each world has `episodes` slots of `num_design_steps` transitions (topology steps then the
+  attribute step) of tensors named in `fields` ({name: (trailing shape, dtype)}); its running
+  episode writes the current slot. When the episode ends, its transitions become *ready* with
+  target G = the episode's return and the world moves to its next slot, so several short episodes
+  of one world within one rollout are all kept. `take_ready()` hands out the ready transitions (a
+  fixed-size batch with a validity mask, so nothing syncs with the host). Size `episodes` to the
+  most episodes a world can finish in one rollout plus the one running on.
 
   Args:
     num_worlds: N.
     num_design_steps: transitions per design stage (5 topology + 1 attribute).
     fields: per-transition tensors to keep.
     device: where everything lives.
+    episodes: E, episode slots per world.
   """
 
   def __init__(
@@ -70,48 +74,52 @@ class DesignReturns:
     num_design_steps: int,
     fields: dict[str, tuple[tuple[int, ...], torch.dtype]],
     device: torch.device | str,
+    episodes: int = 2,
   ):
-    self.num_worlds, self.num_steps = num_worlds, num_design_steps
+    self.num_worlds, self.num_steps, self.episodes = num_worlds, num_design_steps, episodes
     self.device = torch.device(device)
-    shape = (num_worlds, num_design_steps)
+    shape = (num_worlds, episodes, num_design_steps)
     self.data = {
       k: torch.zeros(shape + trailing, dtype=dtype, device=self.device) for k, (trailing, dtype) in fields.items()
     }
     self.filled = torch.zeros(shape, dtype=torch.bool, device=self.device)
     self.ready = torch.zeros(shape, dtype=torch.bool, device=self.device)
     self.target = torch.zeros(shape, dtype=torch.float32, device=self.device)
+    self.slot = torch.zeros(num_worlds, dtype=torch.int64, device=self.device)
+
+  def _current(self, worlds: torch.Tensor) -> torch.Tensor:
+    """[N, E, 1] bool: the running episode's slot of `worlds` ([N] bool)."""
+    onehot = torch.nn.functional.one_hot(self.slot, self.episodes).bool() & worlds[:, None]
+    return onehot[..., None]
 
   def record(self, step: torch.Tensor, worlds: torch.Tensor, values: dict[str, torch.Tensor]) -> None:
-    """Store transition number `step` ([N] int64, 0..num_design_steps-1) of `worlds` ([N] bool).
-
-    A world that starts a new design episode while its previous one is still ready but not yet
-    taken keeps the old transitions only until overwritten: call `take_ready` every epoch.
-    """
-    col = step.clamp(0, self.num_steps - 1)
-    onehot = torch.nn.functional.one_hot(col, self.num_steps).bool() & worlds[:, None]  # [N, S6]
+    """Store transition number `step` ([N] int64, 0..num_design_steps-1) of `worlds` ([N] bool)."""
+    col = torch.nn.functional.one_hot(step.clamp(0, self.num_steps - 1), self.num_steps).bool()  # [N, S6]
+    where = self._current(worlds) & col[:, None, :]  # [N, E, S6]
     for k, v in values.items():
       buf = self.data[k]
-      mask = onehot.reshape(onehot.shape + (1,) * (buf.dim() - 2))
-      buf.copy_(torch.where(mask, v[:, None].to(buf.dtype), buf))
-    self.filled |= onehot
-    self.ready &= ~onehot
+      mask = where.reshape(where.shape + (1,) * (buf.dim() - 3))
+      buf.copy_(torch.where(mask, v[:, None, None].to(buf.dtype), buf))
+    self.filled |= where
+    self.ready &= ~where
 
   def finish(self, worlds: torch.Tensor, episode_return: torch.Tensor) -> None:
     """Episodes of `worlds` ([N] bool) ended with `episode_return` [N]: their design transitions
-    become ready with that target."""
-    newly = self.filled & worlds[:, None]
-    self.target.copy_(torch.where(newly, episode_return[:, None].to(self.target.dtype), self.target))
+    become ready with that target, and those worlds move on to their next slot."""
+    newly = self.filled & self._current(worlds)
+    self.target.copy_(torch.where(newly, episode_return[:, None, None].to(self.target.dtype), self.target))
     self.ready |= newly
-    self.filled &= ~worlds[:, None]
+    self.filled &= ~newly
+    self.slot.copy_(torch.where(worlds, (self.slot + 1) % self.episodes, self.slot))
 
   def take_ready(self) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """All N * num_design_steps slots flattened: (data [M, ...], target [M], valid [M] bool).
+    """All N * E * num_design_steps slots flattened: (data [M, ...], target [M], valid [M] bool).
 
     `valid` marks the ready transitions, which are then released; others must be ignored
     (weight 0) by the update.
     """
     valid = self.ready.flatten().clone()
-    out = {k: v.flatten(0, 1).clone() for k, v in self.data.items()}
+    out = {k: v.flatten(0, 2).clone() for k, v in self.data.items()}
     target = self.target.flatten().clone()
     self.ready.zero_()
     return out, target, valid
