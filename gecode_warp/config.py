@@ -61,5 +61,6 @@ class TrainConfig:
   resume: str | None = _help("continue the run in this directory from its last checkpoint", default=None)
   eval: str | None = _help("evaluate this checkpoint deterministically instead of training", default=None)
   eval_episodes: int = _help("episodes per deterministic evaluation", default=64)
+  eval_every: int = _help("epochs between deterministic evaluations logged during training (0: never)", default=0)
   ppo: PPOConfig = field(default_factory=PPOConfig)
   gecode: GeCodeConfig = field(default_factory=GeCodeConfig)

@@ -183,6 +183,10 @@ class Trainer:
         elapsed = time.perf_counter() - t_log
         self._log(values, steps_since / max(elapsed, 1e-9))
         pending, steps_since, t_log = {}, 0, time.perf_counter()
+      if cfg.eval_every and self.epoch % cfg.eval_every == 0:
+        result = self.evaluate(cfg.eval_episodes, top=0)
+        print(f"eval  {self.epoch:5d} | deterministic return {result['mean_return']:9.2f}", flush=True)
+        self._writer.add_scalar("eval/return", result["mean_return"], self.interactions)
       if self.epoch % cfg.checkpoint_every == 0 or self.epoch == epochs:
         self.save()
     self._writer.close()

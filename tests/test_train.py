@@ -51,7 +51,8 @@ def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
 
 def test_deterministic_evaluation_exports_designs(tmp_path, capsys):
   run = tmp_path / "run"
-  main(ARGS + ["--interactions", "60", "--run-dir", str(run)])
+  main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "1", "--eval-episodes", "2"])
+  assert "deterministic return" in capsys.readouterr().out
   main(["--eval", str(run / CHECKPOINT), "--eval-episodes", "3"])
   out = capsys.readouterr().out
   assert "deterministic evaluation over 3 episodes: mean return" in out
