@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 import warp as wp
 
+from . import distributed
 from .cli import parse_config
 from .config import GeCodeConfig, PPOConfig, TrainConfig
 from .env import CoDesignEnv
@@ -41,16 +42,13 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
   return dataclasses.replace(cfg, device=device, num_worlds=worlds)
 
 
-def _gecode_state(p: BodyGenPPO) -> dict | None:
-  if not isinstance(p, GeCodePPO):
-    return None
-  return {
-    "pool": p.pool.state_dict(),
-    "gene_of_world": p.gene_of_world,
-    "bonus": p.bonus,
-    "code": p.code,
-    "generator": p.generator.get_state(),
-  }
+def _to_cpu(obj):
+  """`obj` with every tensor moved to the CPU (checkpoints and cross-rank gathers)."""
+  if isinstance(obj, torch.Tensor):
+    return obj.detach().cpu()
+  if isinstance(obj, dict):
+    return {k: _to_cpu(v) for k, v in obj.items()}
+  return obj
 
 
 def make_learner(env: CoDesignEnv, cfg: TrainConfig) -> BodyGenPPO:
@@ -81,21 +79,44 @@ class Trainer:
 
   def __init__(self, cfg: TrainConfig):
     self.cfg = cfg = resolve(cfg)
-    torch.manual_seed(cfg.seed)
-    self.env = CoDesignEnv(cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed)
+    self.rank = distributed.rank()
+    torch.manual_seed(cfg.seed)  # identical networks on every rank
+    self.env = CoDesignEnv(cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed + 1000 * self.rank)
     self.ppo = make_learner(self.env, cfg)
+    for net in (self.ppo.policy, self.ppo.critic):
+      distributed.broadcast_state(net)
+    torch.manual_seed(cfg.seed + 1000 * self.rank)  # each rank samples its own actions
     self.epoch = 0
     self.interactions = 0
     self.run_dir = Path(cfg.run_dir)
     self._writer = None
 
   # ------------------------------------------------------------------------------ checkpoints
-  def state_dict(self) -> dict:
+  def _rank_state(self) -> dict:
+    """What differs between ranks: the env, its waiting design states, RNG, per-world genes."""
     p = self.ppo
     rng = {"torch": torch.get_rng_state()}
     if self.env.device.type == "cuda":
       rng["cuda"] = torch.cuda.get_rng_state(self.env.device)
-    return {
+    d = p.design
+    state = {
+      "env": self.env.state_dict(),
+      "rng": rng,
+      "design_returns": {"data": d.data, "filled": d.filled, "ready": d.ready, "target": d.target, "slot": d.slot},
+    }
+    if isinstance(p, GeCodePPO):
+      state["gecode"] = {
+        "gene_of_world": p.gene_of_world,
+        "bonus": p.bonus,
+        "code": p.code,
+        "generator": p.generator.get_state(),
+      }
+    return _to_cpu(state)
+
+  def state_dict(self) -> dict:
+    """The run's checkpoint (a collective call under torch.distributed: every rank's state is gathered)."""
+    p = self.ppo
+    state = {
       "config": dataclasses.asdict(self.cfg),
       "epoch": self.epoch,
       "interactions": self.interactions,
@@ -106,65 +127,70 @@ class Trainer:
       "control_scale": p.control_scale.state_dict(),
       "policy_opt": p.policy_opt.state_dict(),
       "value_opt": p.value_opt.state_dict(),
-      "rng": rng,
-      "env": self.env.state_dict(),
-      "design_returns": {
-        "data": p.design.data,
-        "filled": p.design.filled,
-        "ready": p.design.ready,
-        "target": p.design.target,
-        "slot": p.design.slot,
-      },
-      "gecode": _gecode_state(p),
+      "ranks": distributed.gather_objects(self._rank_state()),
     }
+    if isinstance(p, GeCodePPO):
+      state["pool"] = p.pool.state_dict()
+    return state
 
   def load_state_dict(self, state: dict) -> None:
     p = self.ppo
+    if len(state["ranks"]) != distributed.world_size():
+      raise ValueError(f"checkpoint of {len(state['ranks'])} ranks, this run has {distributed.world_size()}")
     for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale", "policy_opt", "value_opt"):
       getattr(p, name).load_state_dict(state[name])
-    self.env.load_state_dict(state["env"])
-    buf = state["design_returns"]
+    mine = state["ranks"][self.rank]
+    dev = self.env.device
+    self.env.load_state_dict(
+      {k: v.to(dev) if isinstance(v, torch.Tensor) and k != "generator" else v for k, v in mine["env"].items()}
+    )
+    buf = mine["design_returns"]
     for k, v in buf["data"].items():
       p.design.data[k].copy_(v)
     for k in ("filled", "ready", "target", "slot"):
       getattr(p.design, k).copy_(buf[k])
     if isinstance(p, GeCodePPO):
-      g = state["gecode"]
-      p.pool.load_state_dict(g["pool"])
+      p.pool.load_state_dict(state["pool"])
+      g = mine["gecode"]
       for k in ("gene_of_world", "bonus", "code"):
         getattr(p, k).copy_(g[k])
       p.generator.set_state(g["generator"])
-    torch.set_rng_state(state["rng"]["torch"])
-    if "cuda" in state["rng"]:
-      torch.cuda.set_rng_state(state["rng"]["cuda"], self.env.device)
+    torch.set_rng_state(mine["rng"]["torch"])
+    if "cuda" in mine["rng"]:
+      torch.cuda.set_rng_state(mine["rng"]["cuda"], dev)
     self.epoch, self.interactions = state["epoch"], state["interactions"]
 
   def save(self) -> Path:
-    """Write the checkpoint atomically (temporary file + rename)."""
-    self.run_dir.mkdir(parents=True, exist_ok=True)
+    """Write the checkpoint atomically (temporary file + rename); rank 0 writes."""
+    state = self.state_dict()
     path = self.run_dir / CHECKPOINT
-    tmp = path.with_suffix(".tmp")
-    torch.save(self.state_dict(), tmp)
-    os.replace(tmp, path)
+    if self.rank == 0:
+      self.run_dir.mkdir(parents=True, exist_ok=True)
+      tmp = path.with_suffix(".tmp")
+      torch.save(state, tmp)
+      os.replace(tmp, path)
     return path
 
   # ---------------------------------------------------------------------------------- training
   def train(self) -> None:
     cfg = self.cfg
-    self.run_dir.mkdir(parents=True, exist_ok=True)
-    (self.run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-    from torch.utils.tensorboard import SummaryWriter
+    lead = self.rank == 0  # only rank 0 logs and checkpoints
+    if lead:
+      self.run_dir.mkdir(parents=True, exist_ok=True)
+      (self.run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+      from torch.utils.tensorboard import SummaryWriter
 
-    self._writer = SummaryWriter(str(self.run_dir))
+      self._writer = SummaryWriter(str(self.run_dir))
     per_epoch = self.ppo.horizon * cfg.num_worlds
     epochs = math.ceil(cfg.interactions / per_epoch)
     if self.epoch == 0:
       self.env.reset()
-    print(
-      f"[gecode_warp] {cfg.task}: {cfg.num_worlds} worlds on {self.env.device}, horizon {self.ppo.horizon}, "
-      f"{epochs} epochs of {per_epoch} transitions -> {self.run_dir}",
-      flush=True,
-    )
+    if lead:
+      print(
+        f"[gecode_warp] {cfg.task}: {cfg.num_worlds} worlds x {distributed.world_size()} ranks on {self.env.device}, "
+        f"horizon {self.ppo.horizon}, {epochs} epochs of {per_epoch} transitions per rank -> {self.run_dir}",
+        flush=True,
+      )
     pending: dict[str, torch.Tensor] = {}
     t_log = time.perf_counter()
     steps_since = 0
@@ -179,17 +205,22 @@ class Trainer:
         pending[k] = pending.get(k, torch.zeros((), device=v.device)) + v
       if self.epoch % cfg.log_every == 0 or self.epoch == epochs:
         keys = list(pending)
-        values = dict(zip(keys, torch.stack([pending[k] for k in keys]).cpu().tolist(), strict=True))  # one transfer
+        totals = distributed.all_reduce_sum(torch.stack([pending[k] for k in keys]))  # episode stats of all ranks
+        values = dict(zip(keys, totals.cpu().tolist(), strict=True))  # one transfer
+        world = distributed.world_size()
+        values = {k: v if k in stats else v / world for k, v in values.items()}  # losses: mean over ranks
         elapsed = time.perf_counter() - t_log
-        self._log(values, steps_since / max(elapsed, 1e-9))
+        if lead:
+          self._log(values, world * steps_since / max(elapsed, 1e-9))
         pending, steps_since, t_log = {}, 0, time.perf_counter()
-      if cfg.eval_every and self.epoch % cfg.eval_every == 0:
+      if lead and cfg.eval_every and self.epoch % cfg.eval_every == 0:
         result = self.evaluate(cfg.eval_episodes, top=0)
         print(f"eval  {self.epoch:5d} | deterministic return {result['mean_return']:9.2f}", flush=True)
         self._writer.add_scalar("eval/return", result["mean_return"], self.interactions)
       if self.epoch % cfg.checkpoint_every == 0 or self.epoch == epochs:
         self.save()
-    self._writer.close()
+    if lead:
+      self._writer.close()
 
   def _log(self, values: dict[str, float], steps_per_s: float) -> None:
     episodes = values.pop("episodes")
@@ -265,6 +296,7 @@ def _saved_config(state: dict, **changes) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> None:
   cfg = parse_config(TrainConfig, argv, description=__doc__)
+  cfg = dataclasses.replace(cfg, device=distributed.setup(cfg.device))  # torchrun: join the process group
   wp.config.log_level = wp.LOG_WARNING  # no per-module load lines of Warp's compiler
   if cfg.resume:
     state = torch.load(Path(cfg.resume) / CHECKPOINT, map_location="cpu", weights_only=False)

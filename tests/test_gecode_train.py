@@ -80,7 +80,7 @@ def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
   resumed = torch.load(split / CHECKPOINT, weights_only=False)
   for k, v in final["policy"].items():
     torch.testing.assert_close(resumed["policy"][k], v, rtol=0, atol=0)
-  torch.testing.assert_close(resumed["gecode"]["pool"]["genes"], final["gecode"]["pool"]["genes"], rtol=0, atol=0)
+  torch.testing.assert_close(resumed["pool"]["genes"], final["pool"]["genes"], rtol=0, atol=0)
 
 
 def test_ablation_flags_and_missing_encoder(encoder, tmp_path):

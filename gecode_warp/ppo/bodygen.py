@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import distributed
 from ..config import PPOConfig
 from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, CoDesignEnv, EnvActions
 from ..policies import BodyGenCritic, BodyGenPolicy, GeneConditioning
@@ -268,7 +269,7 @@ class BodyGenPPO:
     key = torch.where(batch.valid, batch.stage, len(_STAGES))
     counts = torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)].cpu().tolist()  # the one host transfer
     total = sum(counts)
-    num_minibatches = total // cfg.minibatch
+    num_minibatches = distributed.min_over_ranks(total // cfg.minibatch, dev)  # every rank steps together
     starts = [sum(counts[:s]) for s in _STAGES]
     losses = {k: torch.zeros((), device=dev) for k in ("policy_loss", "value_loss", "entropy", "clip_fraction")}
     steps = 0
@@ -296,6 +297,7 @@ class BodyGenPPO:
     loss = (pred - mb.target).pow(2).mean()
     self.value_opt.zero_grad(set_to_none=True)
     loss.backward()
+    distributed.average_gradients(self.critic)
     torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip)
     self.value_opt.step()
     self._last_value_loss = loss.detach()
@@ -316,6 +318,7 @@ class BodyGenPPO:
     loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
     self.policy_opt.zero_grad(set_to_none=True)
     loss.backward()
+    distributed.average_gradients(self.policy)
     torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip)
     self.policy_opt.step()
     losses["policy_loss"] += loss.detach()
@@ -326,8 +329,9 @@ class BodyGenPPO:
 
 def _standardise(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
   """(x - mean) / std over the valid entries (others unchanged)."""
-  w = valid.float()
-  n = w.sum().clamp_min(1.0)
-  mean = (w * x).sum() / n
-  std = ((w * (x - mean) ** 2).sum() / (n - 1).clamp_min(1.0)).sqrt()
-  return torch.where(valid, (x - mean) / (std + 1e-8), x)
+  w = valid.to(torch.float64)
+  xd = x.to(torch.float64)
+  n, s1, s2 = distributed.all_reduce_sum(torch.stack([w.sum(), (w * xd).sum(), (w * xd * xd).sum()]))  # all ranks
+  mean = s1 / n.clamp_min(1.0)
+  std = ((s2 - n * mean * mean).clamp_min(0.0) / (n - 1).clamp_min(1.0)).sqrt()
+  return torch.where(valid, (xd - mean) / (std + 1e-8), xd).to(x.dtype)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import torch
 
+from .. import distributed
 from ..config import PPOConfig
 from ..env import CoDesignEnv
 from ..morphogene.data import morphology_vectors
@@ -58,6 +59,7 @@ class GeCodePPO(BodyGenPPO):
     self.generator = torch.Generator(device=dev).manual_seed(seed)
     initial = self.encode(env.space.random(genes.num_genes, self.generator))  # anchors from the latent space
     self.pool = MorphogenePool(initial, genes).to(dev)
+    distributed.broadcast_state(self.pool)
     self.gene_of_world = self.pool.sample(n, self.generator)
     self.bonus = torch.zeros(n, device=dev)
     self.code = torch.zeros(n, code_dim, device=dev)
@@ -120,12 +122,12 @@ class GeCodePPO(BodyGenPPO):
 
   def end_epoch(self) -> dict[str, torch.Tensor]:
     """The Morphogene update from this epoch's finished episodes; device scalars/tensors for logging."""
-    ep = self.episodes
-    done = ep["done"].flatten()
-    hit_rate = (ep["hit"].flatten() * done).sum() / done.sum().clamp_min(1)
+    ep = {k: distributed.gather_cat(v.flatten(0, 1)) for k, v in self.episodes.items()}  # every rank's episodes
+    done = ep["done"]
+    hit_rate = (ep["hit"] * done).sum() / done.sum().clamp_min(1)
     out = {"hit_rate": hit_rate}
     if self.update_genes:
-      stats = self.pool.update(ep["gene"].flatten(), ep["code"].flatten(0, 1), ep["return"].flatten(), done)
+      stats = self.pool.update(ep["gene"], ep["code"], ep["return"], done)
       out["eliminated"] = stats["eliminated"].sum().float()
     out["alive"] = self.pool.alive.sum().float()
     out["p_max"] = self.pool.probs.max()

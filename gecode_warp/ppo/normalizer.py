@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .. import distributed
+
 EPS = 1e-8
 CLIP = 10.0
 
@@ -23,14 +25,20 @@ class _RunningMoments(nn.Module):
     self.register_buffer("count", torch.zeros((), dtype=torch.float64))
 
   def update(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> None:
-    """Fold samples x [M, *shape] (rows with weight 0 are ignored; weight [M] in {0, 1})."""
+    """Fold samples x [M, *shape] (rows with weight 0 are ignored; weight [M] in {0, 1}).
+
+    Under torch.distributed the batch moments are summed over ranks, so all ranks agree."""
     x = x.to(torch.float64)
     w = torch.ones(x.shape[0], dtype=torch.float64, device=x.device) if weight is None else weight.to(torch.float64)
     w = w.reshape((-1,) + (1,) * (x.dim() - 1))
-    n = w.sum(0).clamp_min(EPS)  # [*shape] (broadcast)
-    batch_mean = (w * x).sum(0) / n
-    batch_var = (w * (x - batch_mean) ** 2).sum(0) / n
-    n = w.sum()
+    n = w.sum().reshape(1)
+    sums = torch.cat([n, (w * x).sum(0).reshape(-1), (w * x * x).sum(0).reshape(-1)])
+    sums = distributed.all_reduce_sum(sums)
+    k = self.mean.numel()
+    n = sums[0]
+    batch_mean = (sums[1 : 1 + k] / n.clamp_min(EPS)).view_as(self.mean)
+    batch_var = (sums[1 + k :] / n.clamp_min(EPS)).view_as(self.mean) - batch_mean**2
+    batch_var = batch_var.clamp_min(0.0)
     total = self.count + n
     delta = batch_mean - self.mean
     new_mean = self.mean + delta * n / total.clamp_min(EPS)

@@ -1,0 +1,123 @@
+"""Data-parallel training on CPU with gloo and two processes: identical networks, normalisers and
+anchors on every rank, and a checkpoint that resumes."""
+
+import os
+import socket
+
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+ARGS = [
+  "--task",
+  "cheetah",
+  "--num-worlds",
+  "4",
+  "--ppo.batch",
+  "40",
+  "--ppo.minibatch",
+  "16",
+  "--ppo.passes",
+  "2",
+  "--seed",
+  "5",
+  "--log-every",
+  "1",
+]
+
+
+def _worker(rank: int, port: int, argv: list[str], out: str) -> None:
+  os.environ.update(
+    MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank)
+  )
+  import dataclasses
+
+  import warp as wp
+
+  from gecode_warp import distributed
+  from gecode_warp.cli import parse_config
+  from gecode_warp.config import TrainConfig
+  from gecode_warp.train import CHECKPOINT, Trainer, _saved_config
+
+  wp.config.log_level = wp.LOG_WARNING
+  cfg = parse_config(TrainConfig, argv)
+  cfg = dataclasses.replace(cfg, device=distributed.setup(cfg.device))
+  if cfg.resume:
+    state = torch.load(os.path.join(cfg.resume, CHECKPOINT), weights_only=False)
+    trainer = Trainer(_saved_config(state, resume=cfg.resume))
+    trainer.load_state_dict(state)
+  else:
+    trainer = Trainer(cfg)
+  trainer.train()
+  p = trainer.ppo
+  torch.save(
+    {
+      "params": torch.cat([t.detach().flatten() for t in list(p.policy.parameters()) + list(p.critic.parameters())]),
+      "obs_mean": p.obs_norm.mean.clone(),
+      "design_std": p.design_scale.std.clone(),
+      "qpos": trainer.env.qpos.clone(),
+      "genes": p.pool.genes.clone() if hasattr(p, "pool") else None,
+    },
+    os.path.join(out, f"rank{rank}.pt"),
+  )
+  dist.destroy_process_group()
+
+
+def _run(argv, out):
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  mp.spawn(_worker, args=(port, argv, str(out)), nprocs=2, join=True)
+  return [torch.load(out / f"rank{r}.pt") for r in range(2)]
+
+
+def test_two_ranks_stay_identical_and_resume(tmp_path):
+  run = tmp_path / "run"
+  r0, r1 = _run(ARGS + ["--interactions", "80", "--run-dir", str(run)], tmp_path)
+  assert torch.equal(r0["params"], r1["params"])  # gradients averaged: one set of networks
+  assert torch.equal(r0["obs_mean"], r1["obs_mean"]) and torch.equal(r0["design_std"], r1["design_std"])
+  assert not torch.equal(r0["qpos"], r1["qpos"])  # each rank simulates its own worlds
+  state = torch.load(run / "checkpoint.pt", weights_only=False)
+  assert len(state["ranks"]) == 2 and state["epoch"] == 2
+  state["config"]["interactions"] = 160
+  torch.save(state, run / "checkpoint.pt")
+  r0, r1 = _run(["--resume", str(run)], tmp_path)
+  assert torch.equal(r0["params"], r1["params"])
+  assert torch.load(run / "checkpoint.pt", weights_only=False)["epoch"] == 4
+
+
+def test_two_gecode_ranks_share_their_anchors(tmp_path):
+  from gecode_warp.rae import main as rae_main
+
+  rae_main(
+    [
+      "--task",
+      "cheetah",
+      "--epochs",
+      "1",
+      "--dataset-size",
+      "1000",
+      "--batch",
+      "256",
+      "--eval-size",
+      "100",
+      "--spearman-pairs",
+      "100",
+      "--out",
+      str(tmp_path / "rae"),
+    ]
+  )
+  argv = ARGS + [
+    "--algo",
+    "gecode",
+    "--gecode.encoder",
+    str(tmp_path / "rae" / "encoder.pt"),
+    "--gecode.min-hits",
+    "1",
+    "--interactions",
+    "120",
+    "--run-dir",
+    str(tmp_path / "run"),
+  ]
+  r0, r1 = _run(argv, tmp_path)
+  assert torch.equal(r0["params"], r1["params"]) and torch.equal(r0["genes"], r1["genes"])
