@@ -70,7 +70,7 @@ def make_learner(env: CoDesignEnv, cfg: TrainConfig) -> BodyGenPPO:
     gene2brain=g.gene2brain,
     direct_concat=g.direct_concat,
     update_genes=g.gene_update,
-    seed=cfg.seed,
+    seed=cfg.seed + 1000 * distributed.rank(),  # anchors are broadcast from rank 0; draws differ per rank
   )
 
 
