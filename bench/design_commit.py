@@ -4,9 +4,10 @@ For each task and world count N, on one device, it measures:
   1. physics_step_ms: one `mujoco_warp.step` of all N worlds (random valid designs in every world,
      random controls in [-1, 1]); on CUDA the step is captured in a CUDA graph and replayed. Also
      world-steps/s = N / step time.
-  2. commit_ms(k): `SupersetModel.write(state, worlds, check=False)` of k = 16, 64, 256 random distinct
-     worlds through a staging model of 64 worlds (median of repeats; k > N is skipped).
-  3. full_set_const_ms: `mujoco_warp.set_const` on the whole N-world model, the cost the staging avoids.
+  2. commit_ms(k): the env's masked `SupersetModel.commit(state, mask)` with k = 16, 64, 256 random
+     worlds set in the [N] mask (median of repeats; k > N is skipped). Its launches have sizes fixed
+     by N, so k should not matter.
+  3. full_set_const_ms: `mujoco_warp.set_const` on the whole N-world model, what the commit replaces.
 
 Command used for BENCHMARKS.md:
   python bench/design_commit.py --tasks crawler walker-hard --num-worlds 1024 4096 8192 --out bench/results
@@ -32,7 +33,6 @@ from gecode_warp import DesignSpace  # noqa: E402
 from gecode_warp.superset import SupersetModel  # noqa: E402
 
 COMMIT_SIZES = (16, 64, 256)
-STAGING_SIZE = 64
 WARMUP_STEPS = 3
 
 
@@ -63,7 +63,7 @@ def bench_config(
   cuda = device.type == "cuda"
   gen = torch.Generator(device=device).manual_seed(seed)
   space = DesignSpace(task, device=device)
-  sm = SupersetModel(space, num_worlds, staging_size=STAGING_SIZE)
+  sm = SupersetModel(space, num_worlds)
   state = space.random(num_worlds, gen)
   sm.write(state, torch.arange(num_worlds, device=device), check=False)
   ctrl = wp.to_torch(sm.data.ctrl)
@@ -91,8 +91,9 @@ def bench_config(
       if k > num_worlds:
         commit[k] = None
         continue
-      worlds = torch.randperm(num_worlds, generator=gen, device=device)[:k]
-      commit[k] = median_ms(lambda w=worlds: sm.write(state, w, check=False), commit_repeats, cuda)
+      mask = torch.zeros(num_worlds, dtype=torch.bool, device=device)
+      mask[torch.randperm(num_worlds, generator=gen, device=device)[:k]] = True
+      commit[k] = median_ms(lambda m=mask: sm.commit(state, m), commit_repeats, cuda)
     full_ms = median_ms(lambda: mjw.set_const(sm.model, sm.data), commit_repeats, cuda)
   return dict(
     task=task,
@@ -104,7 +105,6 @@ def bench_config(
     full_set_const_ms=full_ms,
     step_repeats=repeats,
     commit_repeats=commit_repeats,
-    staging_size=sm.staging_size,
     qpos_finite=finite,
   )
 
@@ -164,7 +164,7 @@ def main() -> None:
   if args.out is not None:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "design_commit.md").write_text(table + "\n")
-    meta = dict(argv=sys.argv, torch=torch.__version__, warp=wp.__version__, staging_size=STAGING_SIZE)
+    meta = dict(argv=sys.argv, torch=torch.__version__, warp=wp.__version__)
     (args.out / "design_commit.json").write_text(json.dumps(dict(meta=meta, results=rows), indent=2) + "\n")
 
 

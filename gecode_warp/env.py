@@ -8,10 +8,11 @@ When a world finishes its attribute step its design is committed into the supers
 (`SupersetModel.commit`), the world is reset to the new body with the task's reset noise, and the
 observation it gets back is already the control-stage one.
 
-No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step`, and the
-physics substeps are replayed from a CUDA graph. One synchronisation remains on CUDA: the design
-commit and TerrainCrosser's lift are device loops whose condition is read on the host after each
-iteration (`graphs.DeviceLoop`), because their bodies allocate (see BENCHMARKS.md).
+No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step`, the physics
+substeps are replayed from a CUDA graph, and design commits are masked fixed-size launches
+(`DesignConstants`). One synchronisation remains on CUDA, for TerrainCrosser only: its
+raise-until-clear lift is a device loop whose condition is read on the host after each iteration
+(`graphs.DeviceLoop`), because its collision body allocates.
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")
     obs = env.reset()
@@ -114,7 +115,6 @@ class CoDesignEnv:
     num_worlds: N, episodes simulated at once.
     device: torch device ("cpu" runs on the Warp CPU device, "cuda[:i]" on that GPU).
     seed: seed of the reset noise.
-    staging_size: K, worlds per `set_const` batch when designs are committed.
     cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
     nconmax, njmax: per-world contact / constraint capacity of the physics (defaults by size).
   """
@@ -126,7 +126,6 @@ class CoDesignEnv:
     device: str | torch.device = "cpu",
     *,
     seed: int = 0,
-    staging_size: int = 64,
     cuda_graph: bool = True,
     nconmax: int | None = None,
     njmax: int | None = None,
@@ -136,7 +135,7 @@ class CoDesignEnv:
     if self.device.type == "cuda" and self.device.index is None:
       self.device = torch.device("cuda", torch.cuda.current_device())
     self.space = DesignSpace(self.spec, self.device)
-    self.sim = SupersetModel(self.space, num_worlds, staging_size=staging_size, nconmax=nconmax, njmax=njmax)
+    self.sim = SupersetModel(self.space, num_worlds, nconmax=nconmax, njmax=njmax)
     self.num_worlds = num_worlds
     self.num_limbs = self.space.num_slots
     self.obs_dim = self.spec.obs_dim

@@ -2,8 +2,8 @@
 
 `DeviceLoop(condition, body)` runs `body` (Warp launches) while the one-element int32 condition
 it updates is non-zero, through `wp.capture_while`. On the CPU device that is a plain loop. On
-CUDA the condition is read on the host after every iteration, which synchronises: the bodies we
-run (`mujoco_warp.set_const`, collision) allocate device memory, and a CUDA conditional graph
+CUDA the condition is read on the host after every iteration, which synchronises: the body we
+run (TerrainCrosser's lift: kinematics and collision) allocates device memory, and a CUDA conditional graph
 body may not (measured on an H100 with Warp 1.19: "Conditional body graph contains an
 unsupported operation (memory allocation)"). Removing that sync needs allocation-free bodies.
 """

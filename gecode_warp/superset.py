@@ -3,10 +3,10 @@
 `SupersetModel(task, num_worlds)` compiles the task's full slot tree once with `mujoco`, puts it
 on the Warp device with per-world rows for every field a design changes (`DESIGN_FIELDS`) and
 every field `set_const` derives from them (`DERIVED_FIELDS`), and installs the per-world contact
-filter of absent slots. `write(state, worlds)` turns designs into those rows in place: the
-analytic geometry of `gecode_warp.geometry` goes into a small staging model of `staging_size`
-worlds, `mujoco_warp.set_const` runs there, and the rows are scattered into the main model, so the
-cost follows the number of designs written, not `num_worlds`, and no array is ever replaced.
+filter of absent slots. `write(state, worlds)` and the masked `commit(state, mask)` turn designs
+into those rows in place: the analytic geometry of `gecode_warp.geometry` gives the design fields,
+and `DesignConstants` recomputes the derived ones for the written worlds with a fixed number of
+masked launches (no `set_const`, no synchronisation), and no array is ever replaced.
 """
 
 from __future__ import annotations
@@ -18,10 +18,9 @@ import torch
 import warp as wp
 
 from .design import DesignSpace, DesignState, LimbAttributes
+from .design_constants import DesignConstants
 from .geometry import BodyGeometry, body_geometry
-from .graphs import DeviceLoop
 from .kernels.contact_filter import install_contact_filter
-from .kernels.design_commit import gather_rows, scatter_rows, select_pending
 from .scenes.mjcf import SceneDesign, scene_mjcf
 from .tasks import TaskSpec
 
@@ -39,7 +38,7 @@ DESIGN_FIELDS = (
 """Model fields a design changes (batched per world). Joint axes, ranges, armature and qpos0 are
 fixed per slot, so they stay shared."""
 DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0", "geom_rbound", "geom_aabb")
-"""Model fields `mujoco_warp.set_const` derives from the design fields (batched per world)."""
+"""Model fields MuJoCo's `mj_setConst` derives from the design fields (batched per world)."""
 SHARED_FIELDS = (
   "geom_type",
   "geom_contype",
@@ -109,7 +108,6 @@ class SupersetModel:
   Args:
     space: the task's design space (its device is the torch device of every view).
     num_worlds: N.
-    staging_size: K, worlds per `set_const` batch in `write`.
     nconmax, njmax: per-world contact and constraint capacity (defaults from the slot count).
 
   Attributes:
@@ -124,18 +122,14 @@ class SupersetModel:
     space: DesignSpace,
     num_worlds: int,
     *,
-    staging_size: int = 64,
     nconmax: int | None = None,
     njmax: int | None = None,
   ):
     if num_worlds < 1:
       raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
-    if staging_size < 1:
-      raise ValueError(f"staging_size must be >= 1, got {staging_size}")
     self.space = space
     self.spec: TaskSpec = space.spec
     self.num_worlds = num_worlds
-    self.staging_size = min(staging_size, num_worlds)
     self.wp_device = "cpu" if space.device.type == "cpu" else f"cuda:{space.device.index or 0}"
     self.mjm = compile_slot_model(space)
     mjm, tree = self.mjm, space.tree
@@ -153,43 +147,16 @@ class SupersetModel:
     with wp.ScopedDevice(self.wp_device):
       self.model = mjw.put_model(mjm, batch_sizes=batch)
       self.data = mjw.make_data(mjm, nworld=num_worlds, nconmax=nconmax, njmax=njmax)
-      k = self.staging_size
-      self._stage_model = mjw.put_model(mjm, batch_sizes=dict.fromkeys(DESIGN_FIELDS + DERIVED_FIELDS, k))
-      self._stage_data = mjw.make_data(mjm, nworld=k, nconmax=1, njmax=1)
       active = np.ones((num_worlds, mjm.ngeom), dtype=np.int32)
       self._geom_active_wp = wp.array(active, dtype=int)
     install_contact_filter(self.model, self._geom_active_wp)
     self.geom_active = wp.to_torch(self._geom_active_wp)
     self._main = {f: wp.to_torch(getattr(self.model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
-    self._stage = {f: wp.to_torch(getattr(self._stage_model, f)) for f in DESIGN_FIELDS + DERIVED_FIELDS}
+    # bodies outside the design tree (Pusher's cube) keep the compiler's constants
+    self._constants = DesignConstants(
+      mjm, self.model, self.body_of_slot.tolist(), self.geom_of_slot.tolist(), num_worlds, space.device
+    )
     self._actuated = self.actuator_of_slot >= 0
-    self._build_commit(mjm)
-
-  def _build_commit(self, mjm: mujoco.MjModel) -> None:
-    """Flat [rows, F] float views of every batched field and the commit loop's buffers."""
-    n, k, dev = self.num_worlds, self.staging_size, self.space.device
-
-    def flat(t: torch.Tensor) -> wp.array:
-      return wp.from_torch(t.reshape(t.shape[0], -1))
-
-    self._main_flat = {f: flat(self._main[f]) for f in DESIGN_FIELDS + DERIVED_FIELDS}
-    self._stage_flat = {f: flat(self._stage[f]) for f in DESIGN_FIELDS + DERIVED_FIELDS}
-    # bodies outside the design tree (Pusher's cube) keep the compiler's constants: their rows do
-    # not depend on the design, and mujoco_warp's set_const gives a slide-only body a nonzero
-    # rotational invweight where MuJoCo gives 0
-    robot = set(self.body_of_slot.tolist()) | {0}
-    cols = {f: torch.arange(self._main_flat[f].shape[1], dtype=torch.int32, device=dev) for f in DERIVED_FIELDS}
-    designed = torch.tensor([b in robot for b in range(mjm.nbody)], device=dev).repeat_interleave(2)
-    cols["body_invweight0"] = cols["body_invweight0"][designed]
-    self._derived_cols = {f: wp.from_torch(c) for f, c in cols.items()}
-    self._pending = torch.zeros(n, dtype=torch.int32, device=dev)
-    self._remaining = torch.zeros(1, dtype=torch.int32, device=dev)
-    self._stage_rows = torch.zeros(k, dtype=torch.int32, device=dev)
-    self._stage_valid = torch.zeros(k, dtype=torch.int32, device=dev)
-    self._commit_loop = DeviceLoop(self._remaining, self._commit_batch)
-    self._wp_commit = {
-      name: wp.from_torch(getattr(self, f"_{name}")) for name in ("pending", "remaining", "stage_rows", "stage_valid")
-    }
 
   def view(self, field: str) -> torch.Tensor:
     """Zero-copy torch view of a batched model field (e.g. 'body_mass' -> [N, nbody])."""
@@ -220,16 +187,13 @@ class SupersetModel:
     for f, value in rows.items():
       self._main[f][worlds] = value
     self.geom_active[worlds[:, None], self.geom_of_slot] = active.to(torch.int32)
-    self._pending[worlds] = 1
-    self._run_commit()
+    mask = torch.zeros(self.num_worlds, dtype=torch.bool, device=self.space.device)
+    mask[worlds] = True
+    self._constants.update(mask)
 
   def commit(self, state: DesignState, worlds: torch.Tensor) -> None:
-    """Write the designs of the worlds where `worlds` ([N] bool) is true (fixed-size tensor ops;
-    on CUDA the staging loop reads its condition on the host, see `graphs.DeviceLoop`).
-
-    Every tensor op has a size fixed by N; the constants are recomputed by a device-side loop over
-    staging batches of K worlds, so the cost follows the number of designs committed.
-    """
+    """Write the designs of the worlds where `worlds` ([N] bool) is true, without synchronising:
+    every tensor op and launch has a size fixed by N (see `DesignConstants`)."""
     attrs = self.space.decode(state)
     rows = self._design_rows(state.slot_active, attrs, body_geometry(self.space, state.slot_active, attrs))
     for f, value in rows.items():
@@ -237,31 +201,7 @@ class SupersetModel:
       view.copy_(torch.where(worlds.reshape((-1,) + (1,) * (view.dim() - 1)), value, view))
     g = self.geom_of_slot
     self.geom_active[:, g] = torch.where(worlds[:, None], state.slot_active.to(torch.int32), self.geom_active[:, g])
-    self._pending.copy_(worlds)
-    self._run_commit()
-
-  def _run_commit(self) -> None:
-    """Recompute the constants of every pending world, K at a time, in a device-side loop."""
-    self._remaining.copy_(self._pending.sum().reshape(1))
-    self._commit_loop.run()
-
-  def _commit_batch(self) -> None:
-    c, k = self._wp_commit, self.staging_size
-    wp.launch(
-      select_pending, dim=1, inputs=[k, c["pending"]], outputs=[c["stage_rows"], c["stage_valid"], c["remaining"]]
-    )
-    for f in DESIGN_FIELDS:
-      src, dst = self._main_flat[f], self._stage_flat[f]
-      wp.launch(gather_rows, dim=(k, src.shape[1]), inputs=[src, c["stage_rows"], c["stage_valid"]], outputs=[dst])
-    mjw.set_const(self._stage_model, self._stage_data)
-    for f in DERIVED_FIELDS:
-      cols = self._derived_cols[f]
-      wp.launch(
-        scatter_rows,
-        dim=(k, cols.shape[0]),
-        inputs=[self._stage_flat[f], c["stage_rows"], c["stage_valid"], cols],
-        outputs=[self._main_flat[f]],
-      )
+    self._constants.update(worlds)
 
   def _design_rows(self, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry) -> dict[str, torch.Tensor]:
     """Values of every design field for the K' designs, in model layout (float32)."""

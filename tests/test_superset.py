@@ -65,7 +65,7 @@ def test_unbatched_fields_identical_across_designs(name):
 @pytest.mark.parametrize("name", TASK_NAMES)
 def test_writer_and_set_const_match_the_compiler(name):
   space, state = designs(name, 4)
-  sm = SupersetModel(space, 4, staging_size=2)  # two staging batches, world 2 left alone
+  sm = SupersetModel(space, 4)  # world 2 left alone
   worlds = torch.tensor([3, 0, 1])
   sm.write(state, worlds)
   v = {f: sm.view(f).double().numpy() for f in DESIGN_FIELDS + DERIVED_FIELDS}
@@ -142,7 +142,7 @@ def run_superset(space, state, steps, controls, *, inflate_absent=None, filter_o
     for w in range(n):
       ids = absent_geoms[w][absent_geoms[w] >= 0]
       size[w, ids, 0] = inflate_absent
-    mjw.set_const(sm.model, sm.data)
+    sm._constants.update(torch.ones(n, dtype=torch.bool))  # bounds of the inflated geoms
   if not filter_on:
     sm.model.callback.contactfilter = None
   qpos, ctrl = wp.to_torch(sm.data.qpos), wp.to_torch(sm.data.ctrl)
@@ -302,7 +302,7 @@ def test_reference_masses_and_pusher_overlap():
 
 def test_masked_commit_equals_indexed_write():
   space, state = designs("walker-hard", 6, seed=2)
-  by_index, by_mask = SupersetModel(space, 6, staging_size=2), SupersetModel(space, 6, staging_size=2)
+  by_index, by_mask = SupersetModel(space, 6), SupersetModel(space, 6)
   worlds = torch.tensor([0, 2, 3, 5])
   by_index.write(state, worlds)
   mask = torch.zeros(6, dtype=torch.bool)
@@ -311,4 +311,3 @@ def test_masked_commit_equals_indexed_write():
   for f in DESIGN_FIELDS + DERIVED_FIELDS:
     torch.testing.assert_close(by_mask.view(f), by_index.view(f), rtol=0, atol=0)
   assert torch.equal(by_mask.geom_active, by_index.geom_active)
-  assert int(by_mask._pending.sum()) == 0
