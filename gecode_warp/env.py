@@ -12,7 +12,7 @@ No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step
 substeps are replayed from a CUDA graph, and design commits are masked fixed-size launches
 (`DesignConstants`). One synchronisation remains on CUDA, for TerrainCrosser only: its
 raise-until-clear lift is a device loop whose condition is read on the host after each iteration
-(`graphs.DeviceLoop`), because its collision body allocates.
+(`graphs.DeviceLoop`), because its collision body is not known to be allocation-free.
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")
     obs = env.reset()

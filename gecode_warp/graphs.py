@@ -2,10 +2,11 @@
 
 `DeviceLoop(condition, body)` runs `body` (Warp launches) while the one-element int32 condition
 it updates is non-zero, through `wp.capture_while`. On the CPU device that is a plain loop. On
-CUDA the condition is read on the host after every iteration, which synchronises: the body we
-run (TerrainCrosser's lift: kinematics and collision) allocates device memory, and a CUDA conditional graph
-body may not (measured on an H100 with Warp 1.19: "Conditional body graph contains an
-unsupported operation (memory allocation)"). Removing that sync needs allocation-free bodies.
+CUDA the condition is read on the host after every iteration, which synchronises: a CUDA
+conditional graph body may not allocate (measured on an H100 with Warp 1.19, with
+`mujoco_warp.set_const` as the body: "Conditional body graph contains an unsupported operation
+(memory allocation)"), and the body we run (TerrainCrosser's lift: kinematics and collision) is not
+known to be allocation-free.
 """
 
 from __future__ import annotations
