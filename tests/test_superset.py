@@ -66,6 +66,7 @@ def test_unbatched_fields_identical_across_designs(name):
 def test_writer_and_set_const_match_the_compiler(name):
   space, state = designs(name, 4)
   sm = SupersetModel(space, 4)  # world 2 left alone
+  before = {f: sm.view(f)[2].clone() for f in DESIGN_FIELDS + DERIVED_FIELDS}
   worlds = torch.tensor([3, 0, 1])
   sm.write(state, worlds)
   v = {f: sm.view(f).double().numpy() for f in DESIGN_FIELDS + DERIVED_FIELDS}
@@ -104,8 +105,10 @@ def test_writer_and_set_const_match_the_compiler(name):
     assert (v["body_mass"][w, sm.body_of_slot[absent].numpy()] == 0).all()
     assert (v["actuator_gear"][w, sm.actuator_of_slot[absent].numpy()] == 0).all()
     assert (sm.geom_active[w, sm.geom_of_slot].numpy() == active).all()
-  # the untouched world keeps the full-tree model
+  # the untouched world keeps the full-tree model, derived constants included
   np.testing.assert_allclose(v["body_mass"][2], sm.mjm.body_mass, rtol=1e-6)
+  for f, value in before.items():
+    assert torch.equal(sm.view(f)[2], value), f
 
 
 def test_writer_rejects_bad_input():
