@@ -75,6 +75,7 @@ class DesignConstants:
     self._dof_group = ints(_dof_groups(mjm))
     self._actuator_dof = ints(mjm.jnt_dofadr[mjm.actuator_trnid[:, 0]] if mjm.nu else np.zeros(0))
     self._wp_mask, self._wp_minv = wp.from_torch(self._mask), wp.from_torch(self._minv)
+    self._m_values = wp.to_torch(self.data.M)
 
   def update(self, mask: torch.Tensor) -> None:
     """Recompute the derived constants of the worlds where `mask` ([N] bool) is true."""
@@ -113,7 +114,7 @@ class DesignConstants:
 
   def _invert_mass_matrix(self) -> None:
     """M^-1 [N, nv, nv] of every world from the lower-triangle CSR values of `data.M` (float64)."""
-    values = wp.to_torch(self.data.M).double()
+    values = self._m_values.double()
     mass = torch.zeros(self.num_worlds, self.nv, self.nv, dtype=torch.float64, device=self.device)
     mass[:, self._m_rows, self._m_cols] = values
     mass[:, self._m_cols, self._m_rows] = values
