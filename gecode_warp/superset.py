@@ -2,7 +2,7 @@
 
 `SupersetModel(task, num_worlds)` compiles the task's full slot tree once with `mujoco`, puts it
 on the Warp device with per-world rows for every field a design changes (`DESIGN_FIELDS`) and
-every field `set_const` derives from them (`DERIVED_FIELDS`), and installs the per-world contact
+every constant MuJoCo derives from them (`DERIVED_FIELDS`), and installs the per-world contact
 filter of absent slots. `write(state, worlds)` and the masked `commit(state, mask)` turn designs
 into those rows in place: the analytic geometry of `gecode_warp.geometry` gives the design fields,
 and `DesignConstants` recomputes the derived ones for the written worlds with a fixed number of
