@@ -122,6 +122,11 @@ class DesignSpace:
     if spec.family == "3d":
       self.latent_pad[0, 3:] = True
     self.initial_latent = self._initial_latents()
+    initial = torch.as_tensor(self.tree.initial_slots, device=device)
+    self._initial_active = torch.zeros(self.num_slots, dtype=torch.bool, device=device)
+    self._initial_active[initial] = True
+    self._initial_birth = torch.full((self.num_slots,), _BIG, dtype=torch.int64, device=device)
+    self._initial_birth[initial] = torch.arange(len(initial), device=device)
 
   # ----------------------------------------------------------------------------------- encoding
   def encode(self, values: torch.Tensor) -> torch.Tensor:
@@ -163,13 +168,10 @@ class DesignSpace:
   def initial(self, num_worlds: int) -> DesignState:
     """N copies of the task's initial design, creation keys 0..n0-1 in the initial order."""
     S, dev = self.num_slots, self.device
-    slots = torch.as_tensor(self.tree.initial_slots, device=dev)
-    active = torch.zeros(num_worlds, S, dtype=torch.bool, device=dev)
-    active[:, slots] = True
-    birth = torch.full((num_worlds, S), _BIG, dtype=torch.int64, device=dev)
-    birth[:, slots] = torch.arange(len(slots), device=dev)
+    active = self._initial_active.expand(num_worlds, S).clone()
+    birth = self._initial_birth.expand(num_worlds, S).clone()
     latent = self.initial_latent.expand(num_worlds, S, 5).clone()
-    next_birth = torch.full((num_worlds,), len(slots), dtype=torch.int64, device=dev)
+    next_birth = torch.full((num_worlds,), len(self.tree.initial_slots), dtype=torch.int64, device=dev)
     return DesignState(active, latent, birth, next_birth)
 
   def reset_worlds(self, state: DesignState, worlds: torch.Tensor) -> None:

@@ -99,7 +99,8 @@ def body_geometry(space: DesignSpace, active: torch.Tensor, attrs: LimbAttribute
   geom_quat = quat_z_to_vec(start - offset)  # MuJoCo's fromto convention: z from the end to the start
   mass, inertia = capsule_mass_inertia(spec.density, attrs.radius, half_length)
   geom_size = torch.stack([attrs.radius, half_length, torch.zeros_like(half_length)], -1)
-  identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64, device=dev).expand(n, S, 4)
+  identity = torch.zeros(n, S, 4, dtype=torch.float64, device=dev)  # filled, not copied from the host
+  identity[..., 0] = 1.0
   if spec.family == "3d":  # the root is a sphere at its frame origin
     m0, i0 = sphere_mass_inertia(spec.density, attrs.radius[:, 0])
     mass = mass.clone()
@@ -111,7 +112,8 @@ def body_geometry(space: DesignSpace, active: torch.Tensor, attrs: LimbAttribute
     geom_quat = geom_quat.clone()
     geom_quat[:, 0] = identity[:, 0]
     fromto[:, 0] = 0.0
-  absent_size = torch.tensor([ABSENT_GEOM_SIZE, ABSENT_GEOM_SIZE, 0.0], dtype=torch.float64, device=dev)
+  absent_size = torch.zeros(3, dtype=torch.float64, device=dev)
+  absent_size[:2] = ABSENT_GEOM_SIZE
   return BodyGeometry(
     body_pos=body_pos,
     bone_end=bone_end,

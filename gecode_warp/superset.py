@@ -156,7 +156,8 @@ class SupersetModel:
     self._constants = DesignConstants(
       mjm, self.model, self.body_of_slot.tolist(), self.geom_of_slot.tolist(), num_worlds, space.device
     )
-    self._actuated = self.actuator_of_slot >= 0
+    self._actuated_slots = torch.nonzero(self.actuator_of_slot >= 0).flatten()
+    self._actuator_ids = self.actuator_of_slot[self._actuated_slots]
 
   def view(self, field: str) -> torch.Tensor:
     """Zero-copy torch view of a batched model field (e.g. 'body_mass' -> [N, nbody])."""
@@ -216,8 +217,8 @@ class SupersetModel:
     rows["geom_size"][:, g] = geom.geom_size.float()
     rows["geom_pos"][:, g] = geom.geom_pos.float()
     rows["geom_quat"][:, g] = geom.geom_quat.float()
-    gear = torch.where(active, attrs.gear, 0.0)[:, self._actuated].float()
-    rows["actuator_gear"][:, self.actuator_of_slot[self._actuated], 0] = gear
+    gear = torch.where(active, attrs.gear, 0.0)[:, self._actuated_slots].float()
+    rows["actuator_gear"][:, self._actuator_ids, 0] = gear
     return rows
 
   def _check_worlds(self, worlds: torch.Tensor) -> None:
