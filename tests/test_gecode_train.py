@@ -105,3 +105,25 @@ def test_ablation_flags_and_missing_encoder(encoder, tmp_path):
         str(tmp_path / "x"),
       ]
     )
+
+
+def test_gecode_rollout_and_gene_update_make_no_host_round_trip(encoder):
+  from test_host_sync import HostSyncGuard
+
+  from gecode_warp.config import PPOConfig
+  from gecode_warp.env import CoDesignEnv
+  from gecode_warp.morphogene.genes import MorphogeneConfig
+  from gecode_warp.morphogene.rae import load_encoder
+  from gecode_warp.ppo.gecode import GeCodePPO
+
+  env = CoDesignEnv("cheetah", 6)
+  ppo = GeCodePPO(env, PPOConfig(batch=60, minibatch=32, passes=1), load_encoder(encoder), MorphogeneConfig(min_hits=1))
+  env.reset()
+  ppo.collect()  # a warm-up epoch
+  ppo.update(ppo.build_batch())
+  ppo.end_epoch()
+  with HostSyncGuard():
+    ppo.collect()
+    ppo.build_batch()
+    stats = ppo.end_epoch()
+  assert stats["alive"].shape == () and 1 <= float(stats["alive"]) <= 5

@@ -85,3 +85,18 @@ def test_step_path_makes_no_host_round_trip(name):
     env.control_steps.fill_(env.spec.max_control_steps - 1)
     env.step(pool[0])  # truncation: final observations and auto-reset
   assert int(env.stage.eq(0).sum()) == n
+
+
+def test_bodygen_rollout_and_batch_make_no_host_round_trip():
+  from gecode_warp.config import PPOConfig
+  from gecode_warp.ppo.bodygen import BodyGenPPO
+
+  env = CoDesignEnv("cheetah", 6)
+  ppo = BodyGenPPO(env, PPOConfig(batch=60, minibatch=32, passes=1))
+  env.reset()
+  ppo.collect()  # a warm-up epoch
+  ppo.update(ppo.build_batch())
+  with HostSyncGuard():
+    ppo.collect()
+    batch = ppo.build_batch()
+  assert batch.valid.dtype == torch.bool and batch.advantage.shape == batch.valid.shape
