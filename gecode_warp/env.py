@@ -116,7 +116,7 @@ class CoDesignEnv:
     device: torch device ("cpu" runs on the Warp CPU device, "cuda[:i]" on that GPU).
     seed: seed of the reset noise.
     cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
-    nconmax, njmax: per-world contact / constraint capacity of the physics (defaults by size).
+    nconmax, njmax: contact (pooled) and constraint-row capacity per world (see `SupersetModel`).
   """
 
   def __init__(
@@ -153,6 +153,7 @@ class CoDesignEnv:
     d = sim.data
     self.qpos, self.qvel = wp.to_torch(d.qpos), wp.to_torch(d.qvel)
     self.qacc, self.ctrl = wp.to_torch(d.qacc), wp.to_torch(d.ctrl)
+    self.overflow = wp.to_torch(d.overflow)
     qpos0 = torch.as_tensor(mjm.qpos0, dtype=torch.float32, device=dev)
     self._qpos0 = qpos0
     rest = qpos0.clone()
@@ -270,7 +271,10 @@ class CoDesignEnv:
       info: dict with "episode_done" [N] bool, "episode_return" [N] float32 and "episode_length"
         [N] int64 (valid where episode_done), "final_obs" (`EnvObs` of every world before the
         auto-reset; a buffer the env rewrites each step) and
-        "design_committed" [N] bool (worlds whose attribute step committed a new body).
+        "design_committed" [N] bool (worlds whose attribute step committed a new body) and
+        "physics_overflow" [N] int32, mujoco_warp's `OverflowType` bitmask of the world's episode
+        (non-zero: contacts or constraint rows beyond `nconmax`/`njmax` were dropped; mujoco_warp
+        also prints a warning).
     """
     self._check_actions(actions)
     with self._on_stream():
@@ -353,6 +357,7 @@ class CoDesignEnv:
       "episode_length": self.episode_length.clone(),
       "final_obs": self.final_obs,
       "design_committed": attribute,
+      "physics_overflow": self.overflow.clone(),
     }
     self._reset_worlds(done)
     self._observe()
@@ -419,6 +424,7 @@ class CoDesignEnv:
     self._fresh32.copy_(torch.where(worlds, 1, self._fresh32))
     self.qpos.copy_(torch.where(worlds[:, None], self._rest_qpos, self.qpos))
     self.qvel.copy_(torch.where(worlds[:, None], 0.0, self.qvel))
+    self.overflow.copy_(torch.where(worlds, 0, self.overflow))
 
   def _reset_physics(self, worlds: torch.Tensor) -> None:
     """The execution reset of `worlds` [N] bool with the task's noise [8]; absent joints stay 0."""

@@ -108,7 +108,10 @@ class SupersetModel:
   Args:
     space: the task's design space (its device is the torch device of every view).
     num_worlds: N.
-    nconmax, njmax: per-world contact and constraint capacity (defaults from the slot count).
+    nconmax: contacts per world, pooled over the N worlds (default S + 16 for S slots).
+    njmax: constraint rows per world (default 8 S + nv: two pyramidal contacts of 4 rows on every
+      slot, plus a joint limit per dof). mujoco_warp drops what exceeds either and flags it in
+      `data.overflow` (the env reports it as info["physics_overflow"]).
 
   Attributes:
     mjm: the host MjModel of the full tree; model, data: the device Model/Data (N worlds).
@@ -141,8 +144,8 @@ class SupersetModel:
     self.actuator_of_slot = torch.tensor(
       [-1] + [mjm.actuator(f"{n}_joint").id for n in tree.names[1:]], device=space.device
     )
-    nconmax = nconmax or 4 * tree.num_slots + 16
-    njmax = njmax or 4 * nconmax + mjm.nv
+    nconmax = nconmax or tree.num_slots + 16
+    njmax = njmax or 8 * tree.num_slots + mjm.nv
     batch = dict.fromkeys(DESIGN_FIELDS + DERIVED_FIELDS, num_worlds)
     with wp.ScopedDevice(self.wp_device):
       self.model = mjw.put_model(mjm, batch_sizes=batch)

@@ -246,3 +246,21 @@ def test_bad_actions_raise():
     env.step(zeros(env, topology=torch.zeros(2, 14)))
   with pytest.raises(TypeError):
     env.step(EnvActions(topology=np.zeros((2, 14)), attributes=torch.zeros(2, 14, 5), control=torch.zeros(2, 14)))
+
+
+def test_physics_overflow_is_reported_per_world():
+  """njmax = 2 cannot hold a crawler's floor contacts: the overflow shows up in info, per world, and
+  the default capacity never overflows."""
+  seen = {}
+  for njmax in (2, None):
+    env = CoDesignEnv("crawler", 4, njmax=njmax)
+    env.reset()
+    a = zeros(env, control=torch.ones(env.num_worlds, env.num_limbs))
+    flagged = torch.zeros(env.num_worlds, dtype=torch.bool)
+    for _ in range(30):
+      _, _, _, _, info = env.step(a)
+      assert info["physics_overflow"].shape == (4,) and info["physics_overflow"].dtype == torch.int32
+      flagged |= info["physics_overflow"] != 0
+    seen[njmax] = flagged
+  assert seen[2].all()
+  assert not seen[None].any()
