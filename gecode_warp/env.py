@@ -270,7 +270,7 @@ class CoDesignEnv:
       truncated: [N] bool, the 1000th control step completed.
       info: dict with "episode_done" [N] bool, "episode_return" [N] float32 and "episode_length"
         [N] int64 (valid where episode_done), "final_obs" (`EnvObs` of every world before the
-        auto-reset; a buffer the env rewrites each step) and
+        auto-reset; a buffer the env rewrites each step),
         "design_committed" [N] bool (worlds whose attribute step committed a new body) and
         "physics_overflow" [N] int32, mujoco_warp's `OverflowType` bitmask of the world's episode
         (non-zero: contacts or constraint rows beyond `nconmax`/`njmax` were dropped; mujoco_warp
