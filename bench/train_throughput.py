@@ -3,7 +3,8 @@
 Runs `--epochs` epochs of `BodyGenPPO` (BodyGen's PPO settings: batch 50 000, minibatch 2048,
 10 passes) after `--warmup` epochs, timing `collect()` and `build_batch() + update()` with
 device synchronisation around each, and extrapolates the wall-clock of a 50 M-interaction run
-(target on one H100: at most 20 minutes).
+(target on one H100: at most 20 minutes). On CUDA it measures the update both with CUDA-graphed
+minibatch steps and fully eager (the baseline), each with fresh networks on the same env.
 
     python bench/train_throughput.py --task crawler --num-worlds 4096
 """
@@ -39,10 +40,25 @@ def main() -> None:
   parser.add_argument("--minibatch", type=int, default=2048)
   parser.add_argument("--passes", type=int, default=10)
   parser.add_argument("--interactions", type=int, default=50_000_000, help="run length to extrapolate to")
+  parser.add_argument(
+    "--update-modes", nargs="+", choices=["graphs", "eager"], default=None, help="default: both on CUDA, eager on CPU"
+  )
   args = parser.parse_args()
+  modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device)
-  ppo = BodyGenPPO(env, PPOConfig(batch=args.batch, minibatch=args.minibatch, passes=args.passes))
   env.reset()
+  name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
+  print(
+    "| task | worlds | device | update | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) |"
+    " steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|"
+  )
+  for mode in modes:
+    cfg = PPOConfig(batch=args.batch, minibatch=args.minibatch, passes=args.passes, cuda_graphs=mode == "graphs")
+    measure(args, env, BodyGenPPO(env, cfg), f"| {args.task} | {args.num_worlds} | {name} | {mode} ")
+
+
+def measure(args: argparse.Namespace, env: CoDesignEnv, ppo: BodyGenPPO, row: str) -> None:
+  """Time `args.epochs` epochs after `args.warmup`; prints one table row starting with `row`."""
   rollout = update = 0.0
   for epoch in range(args.warmup + args.epochs):
     sync(env.device)
@@ -60,14 +76,10 @@ def main() -> None:
   steps = per_epoch * args.epochs
   total = rollout + update
   run_min = args.interactions / (steps / total) / 60
-  name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
   print(
-    "| task | worlds | device | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) | steps/s (train) |"
-    " 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|"
-  )
-  print(
-    f"| {args.task} | {args.num_worlds} | {name} | {ppo.horizon} | {rollout / args.epochs:.3f} | "
-    f"{update / args.epochs:.3f} | {steps / rollout:,.0f} | {steps / total:,.0f} | {run_min:.1f} |"
+    f"{row}| {ppo.horizon} | {rollout / args.epochs:.3f} | {update / args.epochs:.3f} | {steps / rollout:,.0f} | "
+    f"{steps / total:,.0f} | {run_min:.1f} |",
+    flush=True,
   )
 
 

@@ -26,6 +26,10 @@ class PPOConfig:
   passes: int = _help("passes (PPO epochs) over each batch", default=10)
   minibatch: int = _help("minibatch size; each pass is shuffled, then ordered by stage", default=2048)
   batch: int = _help("transitions per epoch (num_worlds x horizon; the horizon is derived)", default=50_000)
+  cuda_graphs: bool = _help(
+    "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only; elsewhere every step is eager)",
+    default=True,
+  )
 
 
 @dataclass(kw_only=True)

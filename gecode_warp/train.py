@@ -137,8 +137,9 @@ class Trainer:
     p = self.ppo
     if len(state["ranks"]) != distributed.world_size():
       raise ValueError(f"checkpoint of {len(state['ranks'])} ranks, this run has {distributed.world_size()}")
-    for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale", "policy_opt", "value_opt"):
+    for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale"):
       getattr(p, name).load_state_dict(state[name])
+    p.load_optimizers(state["policy_opt"], state["value_opt"])
     mine = state["ranks"][self.rank]
     dev = self.env.device
     self.env.load_state_dict(

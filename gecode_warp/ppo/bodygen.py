@@ -7,7 +7,8 @@ observation normaliser is updated once per epoch with the batch's rows, values a
 return trackers scale the targets, advantages are standardised per kind, and each of the passes
 shuffles the batch, orders it by stage and takes one critic and one actor step per minibatch.
 The only host transfer of an update is one [3] tensor of per-stage state counts, from which every
-minibatch's stage slices follow.
+minibatch's stage slices follow. On CUDA (one process), single-stage minibatch steps replay CUDA
+graphs (`MinibatchGraphs`).
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ from .. import distributed
 from ..config import PPOConfig
 from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, CoDesignEnv, EnvActions
 from ..policies import BodyGenCritic, BodyGenPolicy, GeneConditioning
+from .minibatch_graphs import MinibatchGraphs
 from .normalizer import ObservationNorm, ReturnScale
 from .returns import DesignReturns, control_gae
 
 _STAGES = (0, 1, 2)
+_LOSSES = ("policy_loss", "value_loss", "entropy", "clip_fraction")
 
 
 @dataclass
@@ -69,8 +72,11 @@ class BodyGenPPO:
     self.obs_norm = ObservationNorm(spec.obs_dim).to(dev)
     self.design_scale = ReturnScale().to(dev)
     self.control_scale = ReturnScale().to(dev)
-    self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr)
-    self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr)
+    graphs = cfg.cuda_graphs and dev.type == "cuda" and distributed.world_size() == 1
+    self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr, capturable=graphs)
+    self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr, capturable=graphs)
+    self._loss_sum = torch.zeros(len(_LOSSES), device=dev)  # summed over an update's minibatch steps
+    self.graphs = MinibatchGraphs(self._minibatch_step, cfg.minibatch) if graphs else None
     n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
     self.horizon = max(1, math.ceil(cfg.batch / n))
     if cfg.minibatch > self.horizon * n:
@@ -271,23 +277,52 @@ class BodyGenPPO:
     total = sum(counts)
     num_minibatches = distributed.min_over_ranks(total // cfg.minibatch, dev)  # every rank steps together
     starts = [sum(counts[:s]) for s in _STAGES]
-    losses = {k: torch.zeros((), device=dev) for k in ("policy_loss", "value_loss", "entropy", "clip_fraction")}
-    steps = 0
+    self._loss_sum.zero_()
     for _ in range(cfg.passes):
       perm = torch.randperm(key.shape[0], device=dev)
       order = perm[torch.sort(key[perm], stable=True).indices]
       for m in range(num_minibatches):
         lo, hi = m * cfg.minibatch, (m + 1) * cfg.minibatch
-        mb = batch.take(order[lo:hi])
         parts = [(st, max(lo, starts[st]) - lo, min(hi, starts[st] + counts[st]) - lo) for st in _STAGES]
         parts = [(st, a, b) for st, a, b in parts if b > a]
-        self._critic_step(mb, parts)
-        self._actor_step(mb, parts, losses)
-        steps += 1
-    return {k: v / max(steps, 1) for k, v in losses.items()}
+        if self.graphs is not None and len(parts) == 1:
+          self.graphs.run(parts[0][0], batch, order[lo:hi])
+        else:
+          self._minibatch_step(batch.take(order[lo:hi]), parts)
+    mean = self._loss_sum / max(cfg.passes * num_minibatches, 1)
+    return dict(zip(_LOSSES, mean.unbind(), strict=True))
 
-  def _critic_step(self, mb: Batch, parts) -> None:
+  def load_optimizers(self, policy_state: dict, value_state: dict) -> None:
+    """Load the two Adam states (saved with or without CUDA graphs) and drop graphs captured on the old ones."""
+    graphs = self.graphs is not None
+    for optimiser, state in ((self.policy_opt, policy_state), (self.value_opt, value_state)):
+      optimiser.load_state_dict(state)
+      for group in optimiser.param_groups:
+        group["capturable"] = graphs  # a saved flag would not fit this run's device
+    if graphs:
+      self.graphs = MinibatchGraphs(self._minibatch_step, self.cfg.minibatch)
+
+  def _minibatch_step(self, mb: Batch, parts: list[tuple[int, int, int]]) -> None:
+    """One critic and one actor step on `mb`, whose states [a, b) are in stage st for each (st, a, b) of `parts`;
+    adds (policy loss, value loss, entropy, clip fraction) to `_loss_sum`. No host sync."""
     rows = self.obs_norm(mb.rows)
+    value_loss = self._critic_step(mb, rows, parts)
+    actions = (mb.topology, mb.attributes, mb.control)
+    log_probs, entropies = [], []
+    for st, a, b in parts:
+      lp, ent = self.policy.stage_log_prob(
+        st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b])
+      )
+      log_probs.append(lp)
+      entropies.append(ent)
+    ratio = (torch.cat(log_probs) - mb.log_prob).exp()
+    clipped = ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip)
+    loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
+    _step(self.policy, self.policy_opt, loss, self.cfg.grad_clip)
+    clip_fraction = ((ratio - 1.0).abs() > self.cfg.clip).float().mean()
+    self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
+
+  def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: list[tuple[int, int, int]]) -> torch.Tensor:
     pred = torch.cat(
       [
         self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]))
@@ -295,36 +330,17 @@ class BodyGenPPO:
       ]
     )
     loss = (pred - mb.target).pow(2).mean()
-    self.value_opt.zero_grad(set_to_none=True)
-    loss.backward()
-    distributed.average_gradients(self.critic)
-    torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip)
-    self.value_opt.step()
-    self._last_value_loss = loss.detach()
+    _step(self.critic, self.value_opt, loss, self.cfg.grad_clip)
+    return loss
 
-  def _actor_step(self, mb: Batch, parts, losses) -> None:
-    rows = self.obs_norm(mb.rows)
-    actions = mb.actions()
-    log_probs, entropies = [], []
-    for st, a, b in parts:
-      part = (actions.topology, actions.attributes, actions.control)[st][a:b]
-      lp, ent = self.policy.stage_log_prob(
-        st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], part, self._g(mb.gene[a:b])
-      )
-      log_probs.append(lp)
-      entropies.append(ent)
-    ratio = (torch.cat(log_probs) - mb.log_prob).exp()
-    clipped = ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip)
-    loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
-    self.policy_opt.zero_grad(set_to_none=True)
-    loss.backward()
-    distributed.average_gradients(self.policy)
-    torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.cfg.grad_clip)
-    self.policy_opt.step()
-    losses["policy_loss"] += loss.detach()
-    losses["value_loss"] += self._last_value_loss
-    losses["entropy"] += torch.cat(entropies).mean().detach()
-    losses["clip_fraction"] += ((ratio - 1.0).abs() > self.cfg.clip).float().mean().detach()
+
+def _step(module: torch.nn.Module, optimiser: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float) -> None:
+  """Backward of `loss`, the gradients averaged over ranks and norm-clipped, then one optimiser step."""
+  optimiser.zero_grad(set_to_none=True)
+  loss.backward()
+  distributed.average_gradients(module)
+  torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip)
+  optimiser.step()
 
 
 def _standardise(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
