@@ -8,7 +8,7 @@ inertia, so `update(mask)` computes them directly with a fixed number of launche
 
 1. body_subtreemass and the geom bounds from the design fields (masked Warp kernels);
 2. `mujoco_warp.kinematics`, `com_pos` and `crb` at qpos0 on a constants-only Data of N worlds;
-3. M^-1 of every world in float64 from the CSR mass matrix (torch: Cholesky, triangular inverse);
+3. M^-1 in float64 from the CSR mass matrix (a masked Warp kernel: dense Cholesky, triangular inverse);
 4. body_invweight0, dof_invweight0 and actuator_acc0 from M^-1 (masked Warp kernels).
 
 Every launch and tensor op has a size fixed by N, none synchronises, and only worlds where `mask`
@@ -65,17 +65,15 @@ class DesignConstants:
       self.data = mjw.make_data(mjm, nworld=num_worlds, nconmax=1, njmax=1)  # qpos = qpos0 throughout
     self._mask = torch.zeros(num_worlds, dtype=torch.int32, device=device)
     self._minv = torch.zeros(num_worlds, mjm.nv, mjm.nv, dtype=torch.float32, device=device)
-    self._eye = torch.eye(mjm.nv, dtype=torch.float64, device=device)
-    rows = np.repeat(np.arange(mjm.nv), mjm.M_rownnz)
-    self._m_rows = torch.as_tensor(rows, device=device)
-    self._m_cols = torch.as_tensor(mjm.M_colind[: len(rows)].astype(np.int64), device=device)
     ints = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=int, device=self.wp_device)  # noqa: E731
+    rows = np.repeat(np.arange(mjm.nv), mjm.M_rownnz)
+    self._m_rows, self._m_cols = ints(rows), ints(mjm.M_colind[: len(rows)])
+    self._work = wp.zeros((num_worlds, mjm.nv, mjm.nv), dtype=wp.float64, device=self.wp_device)
     self._bodies, self._geoms = ints(bodies), ints(geoms)
     self._body_dofs = ints(_body_dofs(mjm, bodies))
     self._dof_group = ints(_dof_groups(mjm))
     self._actuator_dof = ints(mjm.jnt_dofadr[mjm.actuator_trnid[:, 0]] if mjm.nu else np.zeros(0))
     self._wp_mask, self._wp_minv = wp.from_torch(self._mask), wp.from_torch(self._minv)
-    self._m_values = wp.to_torch(self.data.M)
 
   def update(self, mask: torch.Tensor) -> None:
     """Recompute the derived constants of the worlds where `mask` ([N] bool) is true."""
@@ -95,8 +93,7 @@ class DesignConstants:
       mjw.kinematics(m, d)
       mjw.com_pos(m, d)
       mjw.crb(m, d)
-    self._invert_mass_matrix()
-    with wp.ScopedDevice(self.wp_device):
+      wp.launch(k.mass_matrix_inverse, dim=n, inputs=[wm, self._m_rows, self._m_cols, d.M, self._work], outputs=[minv])
       wp.launch(
         k.body_invweight0,
         dim=(n, self._bodies.shape[0]),
@@ -111,16 +108,6 @@ class DesignConstants:
           inputs=[wm, self._actuator_dof, m.actuator_gear, minv],
           outputs=[m.actuator_acc0],
         )
-
-  def _invert_mass_matrix(self) -> None:
-    """M^-1 [N, nv, nv] of every world from the lower-triangle CSR values of `data.M` (float64)."""
-    values = self._m_values.double()
-    mass = torch.zeros(self.num_worlds, self.nv, self.nv, dtype=torch.float64, device=self.device)
-    mass[:, self._m_rows, self._m_cols] = values
-    mass[:, self._m_cols, self._m_rows] = values
-    chol, _ = torch.linalg.cholesky_ex(mass)  # no error check: masked-out rows may be anything
-    inv_l = torch.linalg.solve_triangular(chol, self._eye, upper=False)
-    self._minv.copy_(inv_l.mT @ inv_l)
 
 
 def _body_dofs(mjm: mujoco.MjModel, bodies: list[int]) -> np.ndarray:

@@ -8,11 +8,13 @@ When a world finishes its attribute step its design is committed into the supers
 (`SupersetModel.commit`), the world is reset to the new body with the task's reset noise, and the
 observation it gets back is already the control-stage one.
 
-No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step`, the physics
-substeps are replayed from a CUDA graph, and design commits are masked fixed-size launches
-(`DesignConstants`). One synchronisation remains on CUDA, for TerrainCrosser only: its
-raise-until-clear lift is a device loop whose condition is read on the host after each iteration
-(`graphs.DeviceLoop`), because its collision body is not known to be allocation-free.
+No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step`, and design
+commits are masked fixed-size launches (`DesignConstants`). On CUDA the whole step (physics
+substeps, our kernels, the design commit, resets) is one CUDA graph, captured at the third step
+after two eager warm-up steps and replayed on static action buffers. TerrainCrosser is the
+exception: its raise-until-clear lift is a device loop whose condition is read on the host after
+each iteration (`graphs.DeviceLoop`, one synchronisation), because its collision body is not known
+to be allocation-free; its step runs eagerly around a graph of the physics substeps.
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")
     obs = env.reset()
@@ -57,6 +59,8 @@ _REST_LIFT = 100.0
 """Design-stage worlds wait this far above their home pose, clear of every contact."""
 _MAX_LIFTS = 100
 """TerrainCrosser raise-until-clear stops after this many 0.05 m raises (5 m)."""
+_EAGER_STEPS = 2
+"""Steps run eagerly on CUDA before the step graph is captured (loading every kernel on the way)."""
 
 
 @dataclass
@@ -115,7 +119,7 @@ class CoDesignEnv:
     num_worlds: N, episodes simulated at once.
     device: torch device ("cpu" runs on the Warp CPU device, "cuda[:i]" on that GPU).
     seed: seed of the reset noise.
-    cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
+    cuda_graph: replay each step from a CUDA graph (CUDA only; TerrainCrosser: its physics substeps).
     nconmax, njmax: contact (pooled) and constraint-row capacity per world (see `SupersetModel`).
   """
 
@@ -142,9 +146,20 @@ class CoDesignEnv:
     self._generator = torch.Generator(device=self.device).manual_seed(seed)
     self._build_buffers()
     self._build_kernels()
-    self._graph = None
-    self._use_graph = cuda_graph and self.device.type == "cuda"
     self._stream = torch.cuda.Stream(self.device) if self.device.type == "cuda" else None
+    graphs = cuda_graph and self.device.type == "cuda"
+    self._physics_graph_on = graphs and self.spec.lift_step is not None
+    self._physics_graph = None
+    self._step_graph_on = graphs and self.spec.lift_step is None
+    self._step_graph: torch.cuda.CUDAGraph | None = None
+    self._step_out = None  # what the captured step returns (static tensors of the graph)
+    self._eager_steps = 0
+    n, L = num_worlds, self.num_limbs
+    self._actions = EnvActions(  # the captured step's inputs
+      topology=torch.zeros(n, L, dtype=torch.int64, device=self.device),
+      attributes=torch.zeros(n, L, 5, device=self.device),
+      control=torch.zeros(n, L, device=self.device),
+    )
 
   # --------------------------------------------------------------------------------- set-up
   def _build_buffers(self) -> None:
@@ -278,7 +293,33 @@ class CoDesignEnv:
     """
     self._check_actions(actions)
     with self._on_stream():
-      return self._step(actions)
+      if not self._step_graph_on:
+        return self._step(actions)
+      return self._graph_step(actions)
+
+  def _graph_step(self, actions: EnvActions):
+    """`_step` on the static action buffers: eagerly for the first `_EAGER_STEPS` (every kernel gets loaded), then
+    captured once and replayed; the returned tensors are copies of the graph's outputs."""
+    for name in ("topology", "attributes", "control"):
+      getattr(self._actions, name).copy_(getattr(actions, name))
+    if self._step_graph is None:
+      if self._eager_steps < _EAGER_STEPS:
+        self._eager_steps += 1
+        return self._step(self._actions)
+      graph = torch.cuda.CUDAGraph()
+      graph.register_generator_state(self._generator)
+      stream = wp.get_stream(self.sim.wp_device)  # the env stream, as `_on_stream` scoped it
+      with torch.cuda.graph(graph, stream=self._stream, capture_error_mode="thread_local"):
+        wp.capture_begin(stream=stream, external=True, force_module_load=False)
+        try:
+          self._step_out = self._step(self._actions)
+        finally:
+          wp.capture_end(stream=stream)
+      self._step_graph = graph
+    self._step_graph.replay()
+    obs, reward, terminated, truncated, info = self._step_out
+    info = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in info.items()}
+    return obs, reward.clone(), terminated.clone(), truncated.clone(), info
 
   @contextmanager
   def _on_stream(self):
@@ -467,21 +508,21 @@ class CoDesignEnv:
     wp.launch(count_iteration, dim=1, inputs=[_MAX_LIFTS, w["_lift_iters"]], outputs=[w["_lift_count"]])
 
   def _physics(self) -> None:
-    """frame_skip substeps of mujoco_warp for all worlds (a replayed CUDA graph on CUDA)."""
+    """frame_skip substeps of mujoco_warp for all worlds (inside the step graph, or a graph of their own)."""
     m, d = self.sim.model, self.sim.data
     with wp.ScopedDevice(self.sim.wp_device):
-      if not self._use_graph:
+      if not self._physics_graph_on:
         for _ in range(self.spec.frame_skip):
           mjw.step(m, d)
         return
-      if self._graph is None:
+      if self._physics_graph is None:
         for _ in range(self.spec.frame_skip):  # warm up: compile and load every kernel
           mjw.step(m, d)
         with wp.ScopedCapture() as capture:
           for _ in range(self.spec.frame_skip):
             mjw.step(m, d)
-        self._graph = capture.graph
-      wp.capture_launch(self._graph)
+        self._physics_graph = capture.graph
+      wp.capture_launch(self._physics_graph)
 
   def _height(self) -> None:
     """Stepper: root height above the terrain by a downward ray against group-1 geoms [9.2]."""

@@ -5,6 +5,7 @@ never depend on how many designs are committed. The inertial constants read the 
 (`xipos`, `subtree_com`, `cdof`) and the inverse joint-space inertia `minv` of the world:
 
 - `subtree_mass`: body_subtreemass = sum of body_mass over the body's subtree.
+- `mass_matrix_inverse`: M^-1 of the world from the CSR lower triangle of M (dense Cholesky in float64).
 - `geom_bounds`: geom_rbound and the local geom_aabb of sphere, capsule and box geoms.
 - `body_invweight0`: mean diagonal of J M^-1 J^T over the 3 translational and the 3 rotational rows
   of the body's Jacobian at its centre of mass; a component below mjMINVAL takes the other's value.
@@ -39,6 +40,56 @@ def subtree_mass(
   for j in range(body, body + body_subtreenum[body]):
     total += body_mass[world, j]
   body_subtreemass_out[world, body] = total
+
+
+@wp.kernel
+def mass_matrix_inverse(
+  mask: wp.array[int],
+  m_rows: wp.array[int],
+  m_cols: wp.array[int],
+  m_values: wp.array2d[float],
+  work: wp.array3d[wp.float64],
+  # Out:
+  minv_out: wp.array3d[float],
+):
+  """Launch dim N. Entry e of M's lower triangle (`m_cols[e] <= m_rows[e]`) holds `m_values[world, e]`.
+
+  `work` [N, nv, nv] float64 is scratch for the lower triangle: M, then its Cholesky factor L in place, then L^-1 in
+  place (column by column, each column top-down, so every entry read still holds L); M^-1 = L^-T L^-1."""
+  world = wp.tid()
+  if mask[world] == 0:
+    return
+  nv = work.shape[1]
+  for i in range(nv):
+    for j in range(i + 1):
+      work[world, i, j] = wp.float64(0.0)
+  for e in range(m_rows.shape[0]):
+    work[world, m_rows[e], m_cols[e]] = wp.float64(m_values[world, e])
+  for j in range(nv):
+    diag = work[world, j, j]
+    for k in range(j):
+      diag -= work[world, j, k] * work[world, j, k]
+    diag = wp.sqrt(diag)
+    work[world, j, j] = diag
+    for i in range(j + 1, nv):
+      acc = work[world, i, j]
+      for k in range(j):
+        acc -= work[world, i, k] * work[world, j, k]
+      work[world, i, j] = acc / diag
+  for j in range(nv):
+    work[world, j, j] = wp.float64(1.0) / work[world, j, j]
+    for i in range(j + 1, nv):
+      acc = wp.float64(0.0)
+      for k in range(j, i):
+        acc += work[world, i, k] * work[world, k, j]
+      work[world, i, j] = -acc / work[world, i, i]
+  for a in range(nv):
+    for b in range(a + 1):
+      acc = wp.float64(0.0)
+      for k in range(a, nv):
+        acc += work[world, k, a] * work[world, k, b]
+      minv_out[world, a, b] = float(acc)
+      minv_out[world, b, a] = float(acc)
 
 
 @wp.kernel

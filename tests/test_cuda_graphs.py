@@ -1,5 +1,6 @@
-"""CUDA-graphed minibatch steps train like eager ones (needs a CUDA device: run it on the GPU machine), and optimiser
-states saved by a graphed run load into an eager one."""
+"""CUDA graphs change no numbers: the graphed env step against the eager one, graphed minibatch steps against eager
+ones (both need a CUDA device: run them on the GPU machine); optimiser states saved by a graphed run load into an eager
+one (CPU)."""
 
 import dataclasses
 
@@ -7,11 +8,38 @@ import pytest
 import torch
 
 from gecode_warp.config import PPOConfig
-from gecode_warp.env import CoDesignEnv
+from gecode_warp.env import CoDesignEnv, EnvActions
 from gecode_warp.ppo.bodygen import BodyGenPPO
 from gecode_warp.ppo.minibatch_graphs import WARMUP
 
 NORMS = ("obs_norm", "design_scale", "control_scale")
+cuda_only = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
+
+
+@cuda_only
+@pytest.mark.parametrize("task", ["crawler", "stepper"])
+def test_graphed_env_step_matches_eager(task):
+  """40 steps (design commits, resets, terminations) of the step graph against the same env stepped eagerly."""
+  graphed = CoDesignEnv(task, 128, device="cuda", seed=1)
+  eager = CoDesignEnv(task, 128, device="cuda", seed=1, cuda_graph=False)
+  gen = torch.Generator(device="cuda").manual_seed(0)
+  for env in (graphed, eager):
+    env.reset()
+  for _ in range(40):
+    actions = EnvActions(
+      topology=torch.randint(0, 3, (128, graphed.num_limbs), device="cuda", generator=gen),
+      attributes=0.3 * (2 * torch.rand(128, graphed.num_limbs, 5, device="cuda", generator=gen) - 1),
+      control=2 * torch.rand(128, graphed.num_limbs, device="cuda", generator=gen) - 1,
+    )
+    out_g, out_e = graphed.step(actions), eager.step(actions)
+    for a, b in zip(out_g[1:4], out_e[1:4], strict=True):  # reward, terminated, truncated
+      torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out_g[0].limb_obs, out_e[0].limb_obs, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(out_g[0].limb_valid, out_e[0].limb_valid)
+    for key in ("episode_done", "episode_return", "design_committed"):
+      torch.testing.assert_close(out_g[4][key], out_e[4][key], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(graphed.qpos, eager.qpos, rtol=1e-4, atol=1e-4)
+  assert graphed._step_graph is not None and eager._step_graph is None
 
 
 def test_graphed_optimiser_state_loads_into_an_eager_run():
@@ -32,7 +60,7 @@ def test_graphed_optimiser_state_loads_into_an_eager_run():
   assert any(not torch.equal(a, b) for a, b in zip(before, ppo.critic.parameters(), strict=True))
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
+@cuda_only
 def test_graphed_update_matches_eager():
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
