@@ -22,7 +22,7 @@ from .. import distributed
 from ..config import PPOConfig
 from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, CoDesignEnv, EnvActions
 from ..policies import BodyGenCritic, BodyGenPolicy, GeneConditioning
-from .minibatch_graphs import MinibatchGraphs
+from .minibatch_graphs import MinibatchGraphs, Parts
 from .normalizer import ObservationNorm, ReturnScale
 from .returns import DesignReturns, control_gae
 
@@ -49,9 +49,6 @@ class Batch:
 
   def take(self, idx: torch.Tensor) -> Batch:
     return Batch(**{k: v[idx] for k, v in self.__dict__.items()})
-
-  def actions(self) -> EnvActions:
-    return EnvActions(self.topology, self.attributes, self.control)
 
 
 class BodyGenPPO:
@@ -302,7 +299,7 @@ class BodyGenPPO:
     if graphs:
       self.graphs = MinibatchGraphs(self._minibatch_step, self.cfg.minibatch)
 
-  def _minibatch_step(self, mb: Batch, parts: list[tuple[int, int, int]]) -> None:
+  def _minibatch_step(self, mb: Batch, parts: Parts) -> None:
     """One critic and one actor step on `mb`, whose states [a, b) are in stage st for each (st, a, b) of `parts`;
     adds (policy loss, value loss, entropy, clip fraction) to `_loss_sum`. No host sync."""
     rows = self.obs_norm(mb.rows)
@@ -322,7 +319,7 @@ class BodyGenPPO:
     clip_fraction = ((ratio - 1.0).abs() > self.cfg.clip).float().mean()
     self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
 
-  def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: list[tuple[int, int, int]]) -> torch.Tensor:
+  def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts) -> torch.Tensor:
     pred = torch.cat(
       [
         self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]))
