@@ -36,7 +36,10 @@ class PPOConfig:
 class GeCodeConfig:
   """GeCode's Morphogene settings [13.6] and the paper's ablations."""
 
-  encoder: str | None = _help("frozen RAE encoder of the task (python -m gecode_warp.rae writes it)", default=None)
+  encoder: str | None = _help(
+    "frozen RAE encoder of the task (default: runs/rae/<task>/encoder.pt, where python -m gecode_warp.rae writes it)",
+    default=None,
+  )
   num_genes: int = _help("initial Morphogene count N_G", default=5)
   tau_sim: float = _help("cosine similarity threshold of a hit", default=0.4)
   lambda_hit: float = _help("proximity reward of a hit", default=1000.0)
@@ -54,7 +57,9 @@ class TrainConfig:
   """One co-design training run."""
 
   task: str = _help("task name (crawler, stepper, ..., walker-hard)", default="crawler")
-  algo: Literal["bodygen", "gecode"] = _help("learning algorithm (gecode needs --gecode.encoder)", default="bodygen")
+  algo: Literal["bodygen", "gecode"] = _help(
+    "learning algorithm (gecode needs the task's RAE encoder, see --gecode.encoder)", default="gecode"
+  )
   num_worlds: int | None = _help("parallel worlds (default: 4096 on CUDA, 16 on CPU)", default=None)
   device: str | None = _help("torch device (default: cuda if available, else cpu)", default=None)
   seed: int = _help("random seed", default=0)

@@ -34,12 +34,22 @@ CHECKPOINT = "checkpoint.pt"
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
-  """Fill the device-dependent defaults: CUDA if available, else CPU with a small world count."""
+  """Fill the defaults: CUDA if available, else CPU with a small world count; GeCode's encoder path (checked)."""
   device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
   worlds = cfg.num_worlds or (4096 if device.startswith("cuda") else 16)
   if worlds < 1:
     raise ValueError(f"num_worlds must be >= 1, got {worlds}")
-  return dataclasses.replace(cfg, device=device, num_worlds=worlds)
+  gecode = cfg.gecode
+  if cfg.algo == "gecode":
+    encoder = gecode.encoder or f"runs/rae/{cfg.task}/encoder.pt"
+    if not Path(encoder).is_file():
+      raise FileNotFoundError(
+        f"GeCode needs the frozen Morphogene encoder of {cfg.task!r}, and {encoder} is not a file: train it with "
+        f"`python -m gecode_warp.rae --task {cfg.task}` (writes runs/rae/{cfg.task}/encoder.pt), pass "
+        "--gecode.encoder PATH, or train BodyGen with --algo bodygen"
+      )
+    gecode = dataclasses.replace(gecode, encoder=encoder)
+  return dataclasses.replace(cfg, device=device, num_worlds=worlds, gecode=gecode)
 
 
 def _to_cpu(obj):
@@ -52,12 +62,10 @@ def _to_cpu(obj):
 
 
 def make_learner(env: CoDesignEnv, cfg: TrainConfig) -> BodyGenPPO:
-  """BodyGen's PPO, or GeCode's (which loads the frozen RAE encoder)."""
+  """BodyGen's PPO, or GeCode's (which loads the frozen RAE encoder); `cfg` comes from `resolve`."""
   if cfg.algo == "bodygen":
     return BodyGenPPO(env, cfg.ppo)
   g = cfg.gecode
-  if g.encoder is None:
-    raise ValueError("--algo gecode needs --gecode.encoder (train one with: python -m gecode_warp.rae --task TASK)")
   genes = MorphogeneConfig(
     num_genes=g.num_genes, tau_sim=g.tau_sim, lambda_hit=g.lambda_hit, eta=g.eta, min_hits=g.min_hits, top_n=g.top_n
   )

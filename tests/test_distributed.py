@@ -73,7 +73,7 @@ def _run(argv, out):
 
 def test_two_ranks_stay_identical_and_resume(tmp_path):
   run = tmp_path / "run"
-  r0, r1 = _run(ARGS + ["--interactions", "80", "--run-dir", str(run)], tmp_path)
+  r0, r1 = _run(ARGS + ["--algo", "bodygen", "--interactions", "80", "--run-dir", str(run)], tmp_path)
   assert torch.equal(r0["params"], r1["params"])  # gradients averaged: one set of networks
   assert torch.equal(r0["obs_mean"], r1["obs_mean"]) and torch.equal(r0["design_std"], r1["design_std"])
   assert not torch.equal(r0["qpos"], r1["qpos"])  # each rank simulates its own worlds

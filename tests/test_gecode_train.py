@@ -83,28 +83,16 @@ def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
   torch.testing.assert_close(resumed["pool"]["genes"], final["pool"]["genes"], rtol=0, atol=0)
 
 
-def test_ablation_flags_and_missing_encoder(encoder, tmp_path):
+def test_ablation_flags_and_missing_encoder(encoder, tmp_path, monkeypatch):
   run = tmp_path / "abl"
   train_main(args(encoder, run, 60) + ["--no-gecode.gene2body", "--gecode.direct-concat", "--no-gecode.gene-update"])
   state = torch.load(run / CHECKPOINT, weights_only=False)
   assert not any(k.startswith("ada.0") or k.startswith("ada.1") for k in state["policy"])
-  with pytest.raises(ValueError, match="needs --gecode.encoder"):
-    train_main(
-      [
-        "--algo",
-        "gecode",
-        "--task",
-        "cheetah",
-        "--num-worlds",
-        "4",
-        "--ppo.batch",
-        "40",
-        "--ppo.minibatch",
-        "8",
-        "--run-dir",
-        str(tmp_path / "x"),
-      ]
-    )
+  monkeypatch.chdir(tmp_path)  # GeCode is the default algorithm; its default encoder path does not exist here
+  with pytest.raises(FileNotFoundError, match="runs/rae/cheetah/encoder.pt is not a file"):
+    train_main(["--task", "cheetah", "--num-worlds", "4", "--run-dir", str(tmp_path / "x")])
+  with pytest.raises(FileNotFoundError, match="nope.pt is not a file"):
+    train_main(["--task", "cheetah", "--gecode.encoder", str(tmp_path / "nope.pt"), "--run-dir", str(tmp_path / "x")])
 
 
 def test_gecode_rollout_and_gene_update_make_no_host_round_trip(encoder):

@@ -7,6 +7,8 @@ import torch
 from gecode_warp.train import CHECKPOINT, main
 
 ARGS = [
+  "--algo",
+  "bodygen",
   "--task",
   "cheetah",
   "--num-worlds",
