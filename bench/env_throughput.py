@@ -5,7 +5,8 @@ For each task and world count N, on one device, it measures:
      {0, 1, 2}, attribute deltas 0.3 * U[-1, 1], controls U[-1, 1]; a few action sets pre-generated on
      the device and cycled), after a warm-up that captures the graphs and lets terminating episodes
      de-synchronise the worlds' stages. Also env world-steps/s = N / step time and the fraction of
-     worlds in the control stage during the timed window.
+     worlds in the control stage during the timed window. `--step-graph` replays the whole env step from
+     one CUDA graph (the "graph" column says step), else only its physics substeps (physics).
   2. raw physics ms: frame_skip `mujoco_warp.step` calls of the same env's model/data (a CUDA graph on
      CUDA), and env/raw = env step ms / raw physics ms.
   3. CPU MuJoCo steps/s: native MJCFs of the env's first `--cpu-designs` worlds (`export_mjcf`), stepped
@@ -105,7 +106,7 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
   log = lambda msg: print(f"[env_throughput] {task} N={num_worlds}: {msg}", file=sys.stderr, flush=True)  # noqa: E731
   t_start = time.perf_counter()
   gen = torch.Generator(device=device).manual_seed(args.seed)
-  env = CoDesignEnv(task, num_worlds, device, seed=args.seed, cuda_graph=True)
+  env = CoDesignEnv(task, num_worlds, device, seed=args.seed, step_graph=args.step_graph)
   actions = [random_actions(env, gen) for _ in range(NUM_ACTION_SETS)]
   env.reset()
   for i in range(args.warmup):
@@ -146,6 +147,7 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
     task=task,
     num_worlds=num_worlds,
     device=torch.cuda.get_device_name(device) if cuda else "cpu",
+    graph="step" if args.step_graph and cuda else "physics" if cuda else "-",
     env_step_ms=env_ms,
     env_world_steps_per_s=world_rate,
     control_fraction=control_fraction,
@@ -164,11 +166,11 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
 
 def markdown_table(rows: list[dict]) -> str:
   """The results as a markdown table."""
-  head = ["task", "worlds", "device", "env step ms", "env world-steps/s", "control fraction", "raw physics ms"]
+  head = ["task", "worlds", "device", "graph", "env step ms", "env world-steps/s", "control fraction", "raw physics ms"]
   head += ["env/raw", "CPU MuJoCo steps/s (cores)", "GPU/CPU"]
   lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" for _ in head) + "|"]
   for r in rows:
-    cells = [r["task"], str(r["num_worlds"]), r["device"], f"{r['env_step_ms']:.3f}"]
+    cells = [r["task"], str(r["num_worlds"]), r["device"], r["graph"], f"{r['env_step_ms']:.3f}"]
     cells += [f"{r['env_world_steps_per_s']:,.0f}", f"{r['control_fraction']:.3f}", f"{r['raw_physics_ms']:.3f}"]
     cells += [f"{r['env_over_raw']:.3f}", f"{r['cpu_mujoco_steps_per_s']:,.0f} ({r['cpu_processes']})"]
     cells.append(f"{r['gpu_over_cpu']:.2f}")
@@ -187,6 +189,7 @@ def main() -> None:
   p.add_argument("--cpu-designs", type=int, default=64, help="env worlds exported for the CPU MuJoCo baseline")
   p.add_argument("--cpu-seconds", type=float, default=3.0, help="wall time of the CPU MuJoCo baseline")
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
   p.add_argument("--out", type=Path, default=None, help="directory for env_throughput.md and env_throughput.json")
   args = p.parse_args()
   device = torch.device(args.device)

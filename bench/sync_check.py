@@ -36,12 +36,13 @@ def main() -> None:
   parser.add_argument("--num-worlds", type=int, default=4096)
   parser.add_argument("--warmup", type=int, default=20)
   parser.add_argument("--steps", type=int, default=300)
+  parser.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
   args = parser.parse_args()
   if not torch.cuda.is_available():
     sys.exit("sync_check needs CUDA")
   rows = []
   for task in args.tasks:
-    env = CoDesignEnv(task, args.num_worlds, device="cuda")
+    env = CoDesignEnv(task, args.num_worlds, device="cuda", step_graph=args.step_graph)
     g = torch.Generator(device=env.device).manual_seed(0)
     pool = [random_actions(env, g) for _ in range(8)]
     env.reset()

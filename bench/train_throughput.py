@@ -40,12 +40,13 @@ def main() -> None:
   parser.add_argument("--minibatch", type=int, default=2048)
   parser.add_argument("--passes", type=int, default=10)
   parser.add_argument("--interactions", type=int, default=50_000_000, help="run length to extrapolate to")
+  parser.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
   parser.add_argument(
     "--update-modes", nargs="+", choices=["graphs", "eager"], default=None, help="default: both on CUDA, eager on CPU"
   )
   args = parser.parse_args()
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
-  env = CoDesignEnv(args.task, args.num_worlds, device=args.device)
+  env = CoDesignEnv(args.task, args.num_worlds, device=args.device, step_graph=args.step_graph)
   env.reset()
   name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
   print(

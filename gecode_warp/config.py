@@ -27,8 +27,8 @@ class PPOConfig:
   minibatch: int = _help("minibatch size; each pass is shuffled, then ordered by stage", default=2048)
   batch: int = _help("transitions per epoch (num_worlds x horizon; the horizon is derived)", default=50_000)
   cuda_graphs: bool = _help(
-    "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only; elsewhere every step is eager)",
-    default=True,
+    "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only; opt-in until checked on a GPU)",
+    default=False,
   )
 
 
@@ -62,6 +62,10 @@ class TrainConfig:
   )
   num_worlds: int | None = _help("parallel worlds (default: 4096 on CUDA, 16 on CPU)", default=None)
   device: str | None = _help("torch device (default: cuda if available, else cpu)", default=None)
+  step_graph: bool = _help(
+    "replay each env step from one CUDA graph (CUDA only, not TerrainCrosser; opt-in until checked on a GPU)",
+    default=False,
+  )
   seed: int = _help("random seed", default=0)
   interactions: int = _help("total environment transitions to train for", default=50_000_000)
   run_dir: str = _help("directory of this run (config, checkpoints, TensorBoard events)", default="runs/default")

@@ -9,12 +9,14 @@ When a world finishes its attribute step its design is committed into the supers
 observation it gets back is already the control-stage one.
 
 No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step`, and design
-commits are masked fixed-size launches (`DesignConstants`). On CUDA the whole step (physics
-substeps, our kernels, the design commit, resets) is one CUDA graph, captured at the third step
-after two eager warm-up steps and replayed on static action buffers. TerrainCrosser is the
-exception: its raise-until-clear lift is a device loop whose condition is read on the host after
-each iteration (`graphs.DeviceLoop`, one synchronisation), because its collision body is not known
-to be allocation-free; its step runs eagerly around a graph of the physics substeps.
+commits are masked fixed-size launches (`DesignConstants`). On CUDA the physics substeps replay
+from a CUDA graph. With `step_graph=True` the whole step (physics substeps, our kernels, the
+design commit, resets) is one CUDA graph instead, captured at the third step after two eager
+warm-up steps and replayed on static action buffers; it is opt-in until a GPU run has checked it
+against the eager step (`tests/test_cuda_graphs.py`). TerrainCrosser's raise-until-clear lift is
+a device loop whose condition is read on the host after each iteration (`graphs.DeviceLoop`, one
+synchronisation), because its collision body is not known to be allocation-free; its step always
+runs eagerly around the physics graph.
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")
     obs = env.reset()
@@ -119,7 +121,9 @@ class CoDesignEnv:
     num_worlds: N, episodes simulated at once.
     device: torch device ("cpu" runs on the Warp CPU device, "cuda[:i]" on that GPU).
     seed: seed of the reset noise.
-    cuda_graph: replay each step from a CUDA graph (CUDA only; TerrainCrosser: its physics substeps).
+    cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
+    step_graph: replay the whole step from one CUDA graph instead (CUDA and `cuda_graph` only; not for
+      TerrainCrosser, whose lift syncs); opt-in until checked on a GPU.
     nconmax, njmax: contact (pooled) and constraint-row capacity per world (see `SupersetModel`).
   """
 
@@ -131,6 +135,7 @@ class CoDesignEnv:
     *,
     seed: int = 0,
     cuda_graph: bool = True,
+    step_graph: bool = False,
     nconmax: int | None = None,
     njmax: int | None = None,
   ):
@@ -148,9 +153,9 @@ class CoDesignEnv:
     self._build_kernels()
     self._stream = torch.cuda.Stream(self.device) if self.device.type == "cuda" else None
     graphs = cuda_graph and self.device.type == "cuda"
-    self._physics_graph_on = graphs and self.spec.lift_step is not None
+    self._step_graph_on = graphs and step_graph and self.spec.lift_step is None
+    self._physics_graph_on = graphs and not self._step_graph_on
     self._physics_graph = None
-    self._step_graph_on = graphs and self.spec.lift_step is None
     self._step_graph: torch.cuda.CUDAGraph | None = None
     self._step_out = None  # what the captured step returns (static tensors of the graph)
     self._eager_steps = 0

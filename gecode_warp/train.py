@@ -89,7 +89,9 @@ class Trainer:
     self.cfg = cfg = resolve(cfg)
     self.rank = distributed.rank()
     torch.manual_seed(cfg.seed)  # identical networks on every rank
-    self.env = CoDesignEnv(cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed + 1000 * self.rank)
+    self.env = CoDesignEnv(
+      cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed + 1000 * self.rank, step_graph=cfg.step_graph
+    )
     self.ppo = make_learner(self.env, cfg)
     for net in (self.ppo.policy, self.ppo.critic):
       distributed.broadcast_state(net)

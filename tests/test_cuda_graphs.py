@@ -20,7 +20,7 @@ cuda_only = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graph
 @pytest.mark.parametrize("task", ["crawler", "stepper"])
 def test_graphed_env_step_matches_eager(task):
   """40 steps (design commits, resets, terminations) of the step graph against the same env stepped eagerly."""
-  graphed = CoDesignEnv(task, 128, device="cuda", seed=1)
+  graphed = CoDesignEnv(task, 128, device="cuda", seed=1, step_graph=True)
   eager = CoDesignEnv(task, 128, device="cuda", seed=1, cuda_graph=False)
   gen = torch.Generator(device="cuda").manual_seed(0)
   for env in (graphed, eager):
@@ -64,7 +64,7 @@ def test_graphed_optimiser_state_loads_into_an_eager_run():
 def test_graphed_update_matches_eager():
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
-  cfg = PPOConfig(batch=8192, minibatch=256, passes=3)
+  cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True)
   torch.manual_seed(0)
   graphed = BodyGenPPO(env, cfg)
   eager = BodyGenPPO(env, dataclasses.replace(cfg, cuda_graphs=False))
