@@ -122,8 +122,8 @@ class CoDesignEnv:
     device: torch device ("cpu" runs on the Warp CPU device, "cuda[:i]" on that GPU).
     seed: seed of the reset noise.
     cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
-    step_graph: replay the whole step from one CUDA graph instead (CUDA and `cuda_graph` only; not for
-      TerrainCrosser, whose lift syncs); opt-in until checked on a GPU.
+    step_graph: replay the whole step from one CUDA graph instead (CUDA and `cuda_graph` only; a
+      ValueError for TerrainCrosser, whose lift syncs); opt-in until checked on a GPU.
     nconmax, njmax: contact (pooled) and constraint-row capacity per world (see `SupersetModel`).
   """
 
@@ -140,6 +140,8 @@ class CoDesignEnv:
     njmax: int | None = None,
   ):
     self.spec = get_task(task) if isinstance(task, str) else task
+    if step_graph and self.spec.lift_step is not None:
+      raise ValueError(f"step_graph=True is not available for {self.spec.name}: its reset lift syncs with the host")
     self.device = torch.device(device)
     if self.device.type == "cuda" and self.device.index is None:
       self.device = torch.device("cuda", torch.cuda.current_device())
@@ -153,7 +155,7 @@ class CoDesignEnv:
     self._build_kernels()
     self._stream = torch.cuda.Stream(self.device) if self.device.type == "cuda" else None
     graphs = cuda_graph and self.device.type == "cuda"
-    self._step_graph_on = graphs and step_graph and self.spec.lift_step is None
+    self._step_graph_on = graphs and step_graph
     self._physics_graph_on = graphs and not self._step_graph_on
     self._physics_graph = None
     self._step_graph: torch.cuda.CUDAGraph | None = None

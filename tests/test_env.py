@@ -246,6 +246,8 @@ def test_bad_actions_raise():
     env.step(zeros(env, topology=torch.zeros(2, 14)))
   with pytest.raises(TypeError):
     env.step(EnvActions(topology=np.zeros((2, 14)), attributes=torch.zeros(2, 14, 5), control=torch.zeros(2, 14)))
+  with pytest.raises(ValueError, match="(?i)step_graph=True is not available for terraincrosser"):
+    CoDesignEnv("terraincrosser", 2, step_graph=True)
 
 
 def test_physics_overflow_is_reported_per_world():
