@@ -48,14 +48,16 @@ def main() -> None:
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, step_graph=args.step_graph)
   env.reset()
-  name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
+  cuda = env.device.type == "cuda"
+  name = torch.cuda.get_device_name(env.device) if cuda else "cpu"
+  env_graph = ("step" if args.step_graph else "physics") if cuda else "-"
   print(
-    "| task | worlds | device | update | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) |"
-    " steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|"
+    "| task | worlds | device | env graph | update | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) |"
+    " steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|---|"
   )
   for mode in modes:
     cfg = PPOConfig(batch=args.batch, minibatch=args.minibatch, passes=args.passes, cuda_graphs=mode == "graphs")
-    measure(args, env, BodyGenPPO(env, cfg), f"| {args.task} | {args.num_worlds} | {name} | {mode} ")
+    measure(args, env, BodyGenPPO(env, cfg), f"| {args.task} | {args.num_worlds} | {name} | {env_graph} | {mode} ")
 
 
 def measure(args: argparse.Namespace, env: CoDesignEnv, ppo: BodyGenPPO, row: str) -> None:
