@@ -64,22 +64,22 @@ class DesignConstants:
     with wp.ScopedDevice(self.wp_device):
       self.data = mjw.make_data(mjm, nworld=num_worlds, nconmax=1, njmax=1)  # qpos = qpos0 throughout
     self._mask = torch.zeros(num_worlds, dtype=torch.int32, device=device)
-    self._minv = torch.zeros(num_worlds, mjm.nv, mjm.nv, dtype=torch.float32, device=device)
     ints = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=int, device=self.wp_device)  # noqa: E731
     rows = np.repeat(np.arange(mjm.nv), mjm.M_rownnz)
     self._m_rows, self._m_cols = ints(rows), ints(mjm.M_colind[: len(rows)])
     self._work = wp.zeros((num_worlds, mjm.nv, mjm.nv), dtype=wp.float64, device=self.wp_device)
+    self._minv = wp.zeros((num_worlds, mjm.nv, mjm.nv), dtype=float, device=self.wp_device)
     self._bodies, self._geoms = ints(bodies), ints(geoms)
     self._body_dofs = ints(_body_dofs(mjm, bodies))
     self._dof_group = ints(_dof_groups(mjm))
     self._actuator_dof = ints(mjm.jnt_dofadr[mjm.actuator_trnid[:, 0]] if mjm.nu else np.zeros(0))
-    self._wp_mask, self._wp_minv = wp.from_torch(self._mask), wp.from_torch(self._minv)
+    self._wp_mask = wp.from_torch(self._mask)
 
   def update(self, mask: torch.Tensor) -> None:
     """Recompute the derived constants of the worlds where `mask` ([N] bool) is true."""
     m, d, n = self.model, self.data, self.num_worlds
     self._mask.copy_(mask)
-    wm, minv = self._wp_mask, self._wp_minv
+    wm, minv = self._wp_mask, self._minv
     with wp.ScopedDevice(self.wp_device):
       wp.launch(
         k.subtree_mass, dim=(n, m.nbody), inputs=[wm, m.body_subtreenum, m.body_mass], outputs=[m.body_subtreemass]

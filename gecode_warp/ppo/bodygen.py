@@ -291,13 +291,12 @@ class BodyGenPPO:
 
   def load_optimizers(self, policy_state: dict, value_state: dict) -> None:
     """Load the two Adam states (saved with or without CUDA graphs) and drop graphs captured on the old ones."""
-    graphs = self.graphs is not None
     for optimiser, state in ((self.policy_opt, policy_state), (self.value_opt, value_state)):
       optimiser.load_state_dict(state)
       for group in optimiser.param_groups:
-        group["capturable"] = graphs  # a saved flag would not fit this run's device
-    if graphs:
-      self.graphs = MinibatchGraphs(self._minibatch_step, self.cfg.minibatch)
+        group["capturable"] = self.graphs is not None  # a saved flag would not fit this run's device
+    if self.graphs is not None:
+      self.graphs.clear()
 
   def _minibatch_step(self, mb: Batch, parts: Parts) -> None:
     """One critic and one actor step on `mb`, whose states [a, b) are in stage st for each (st, a, b) of `parts`;

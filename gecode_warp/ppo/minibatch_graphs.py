@@ -33,6 +33,10 @@ class MinibatchGraphs:
 
   def __init__(self, step: Callable[[Batch, Parts], None], size: int):
     self.step, self.size = step, size
+    self.clear()
+
+  def clear(self) -> None:
+    """Forget every capture (needed once tensors a step reads or writes, e.g. optimiser states, are replaced)."""
     self.buffers: dict[int, Batch] = {}
     self.graphs: dict[int, torch.cuda.CUDAGraph] = {}
     self.warmed: dict[int, int] = {}
@@ -49,13 +53,14 @@ class MinibatchGraphs:
       return
     parts = [(stage, 0, self.size)]
     minibatch = self.buffers[stage]
-    if self.warmed.get(stage, 0) < WARMUP:
+    warmed = self.warmed.get(stage, 0)
+    if warmed < WARMUP:
       main, side = torch.cuda.current_stream(), torch.cuda.Stream()
       side.wait_stream(main)
       with torch.cuda.stream(side):
         self.step(minibatch, parts)
       main.wait_stream(side)
-      self.warmed[stage] = self.warmed.get(stage, 0) + 1
+      self.warmed[stage] = warmed + 1
       return
     graph = torch.cuda.CUDAGraph()
     with torch.cuda.graph(graph):
