@@ -147,7 +147,7 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
     task=task,
     num_worlds=num_worlds,
     device=torch.cuda.get_device_name(device) if cuda else "cpu",
-    graph="step" if args.step_graph and cuda else "physics" if cuda else "-",
+    graph=env.graph_mode or "-",
     env_step_ms=env_ms,
     env_world_steps_per_s=world_rate,
     control_fraction=control_fraction,

@@ -18,16 +18,9 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-from gecode_warp.env import CoDesignEnv, EnvActions  # noqa: E402
+from env_throughput import random_actions  # noqa: E402  (the same action mix; bench/ is on the script's path)
 
-
-def random_actions(env: CoDesignEnv, generator: torch.Generator) -> EnvActions:
-  n, L, dev = env.num_worlds, env.num_limbs, env.device
-  return EnvActions(
-    topology=torch.randint(0, 3, (n, L), device=dev, generator=generator),
-    attributes=0.3 * (2 * torch.rand(n, L, 5, device=dev, generator=generator) - 1),
-    control=2 * torch.rand(n, L, device=dev, generator=generator) - 1,
-  )
+from gecode_warp.env import CoDesignEnv  # noqa: E402
 
 
 def main() -> None:

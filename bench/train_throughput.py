@@ -48,9 +48,8 @@ def main() -> None:
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, step_graph=args.step_graph)
   env.reset()
-  cuda = env.device.type == "cuda"
-  name = torch.cuda.get_device_name(env.device) if cuda else "cpu"
-  env_graph = ("step" if args.step_graph else "physics") if cuda else "-"
+  name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
+  env_graph = env.graph_mode or "-"
   print(
     "| task | worlds | device | env graph | update | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) |"
     " steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|---|"

@@ -282,6 +282,11 @@ class CoDesignEnv:
       self._observe()
     return self.obs
 
+  @property
+  def graph_mode(self) -> str | None:
+    """What replays from a CUDA graph: "step" (the whole step), "physics" (its substeps) or None (all eager)."""
+    return "step" if self._step_graph_on else "physics" if self._physics_graph_on else None
+
   def step(self, actions: EnvActions):
     """Advance every world by one transition of its own stage.
 
