@@ -70,8 +70,8 @@ class BodyGenPPO:
     self.design_scale = ReturnScale().to(dev)
     self.control_scale = ReturnScale().to(dev)
     graphs = cfg.cuda_graphs and dev.type == "cuda" and distributed.world_size() == 1
-    self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr, capturable=graphs)
-    self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr, capturable=graphs)
+    self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr, capturable=graphs, fused=True)
+    self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr, capturable=graphs, fused=True)
     self._loss_sum = torch.zeros(len(_LOSSES), device=dev)  # summed over an update's minibatch steps
     self.graphs = MinibatchGraphs(self._minibatch_step, cfg.minibatch) if graphs else None
     n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
