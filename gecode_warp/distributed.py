@@ -54,14 +54,14 @@ def min_over_ranks(value: int, device: torch.device) -> int:
   return int(t)
 
 
-def average_gradients(module: torch.nn.Module) -> None:
-  """Average the gradients of `module`'s parameters over ranks (one flat all-reduce)."""
+def average_gradients(params: list[torch.Tensor]) -> None:
+  """Average the gradients of `params` over ranks (one flat all-reduce)."""
   if not active():
     return
-  for p in module.parameters():  # a stack this rank's minibatch did not use still joins the reduction
+  for p in params:  # a stack this rank's minibatch did not use still joins the reduction
     if p.grad is None:
       p.grad = torch.zeros_like(p)
-  grads = [p.grad for p in module.parameters()]
+  grads = [p.grad for p in params]
   flat = torch.cat([g.flatten() for g in grads])
   dist.all_reduce(flat)
   flat /= world_size()

@@ -314,7 +314,7 @@ class BodyGenPPO:
     ratio = (torch.cat(log_probs) - mb.log_prob).exp()
     clipped = ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip)
     loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
-    _step(self.policy, self.policy_opt, loss, self.cfg.grad_clip)
+    _step(self.policy_opt, loss, self.cfg.grad_clip)
     clip_fraction = ((ratio - 1.0).abs() > self.cfg.clip).float().mean()
     self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
 
@@ -326,16 +326,18 @@ class BodyGenPPO:
       ]
     )
     loss = (pred - mb.target).pow(2).mean()
-    _step(self.critic, self.value_opt, loss, self.cfg.grad_clip)
+    _step(self.value_opt, loss, self.cfg.grad_clip)
     return loss
 
 
-def _step(module: torch.nn.Module, optimiser: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float) -> None:
-  """Backward of `loss`, the gradients averaged over ranks and norm-clipped, then one optimiser step."""
+def _step(optimiser: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float) -> None:
+  """Backward of `loss`, the gradients of the optimiser's (one group of) parameters averaged over ranks and
+  norm-clipped, then one optimiser step. The group's parameter list is reused, not rebuilt from the module tree."""
+  params = optimiser.param_groups[0]["params"]
   optimiser.zero_grad(set_to_none=True)
   loss.backward()
-  distributed.average_gradients(module)
-  torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip)
+  distributed.average_gradients(params)
+  torch.nn.utils.clip_grad_norm_(params, grad_clip)
   optimiser.step()
 
 
