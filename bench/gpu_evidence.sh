@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# The GPU runs behind BENCHMARKS.md in one go, each under its own time limit, logs under $OUT/logs.
+#   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
+#   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (<10 min)
+#   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
+#   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds
+# codesign reads I= (interactions per run, 3e6), T= (seconds per run, 270), R= (RAE seconds, 150; 0 skips it),
+# ENC= (encoder used when the RAE is skipped or cut off) and G= (extra train flags, e.g. "--step-graph --ppo.cuda-graphs").
+set -u
+mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|codesign}
+OUT=${OUT:-bench/results/gpu_evidence}
+mkdir -p "$OUT/logs"
+run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a failure, record rc and wall time
+  local name=$1 limit=$2 start=$SECONDS
+  shift 2
+  timeout "$limit" "$@" > "$OUT/logs/$name.log" 2>&1
+  echo "$name rc=$? $((SECONDS - start))s" | tee -a "$OUT/logs/summary.txt"
+}
+tests() { run tests 180 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
+env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
+  run "$1" "$2" python3 bench/env_throughput.py --tasks $3 --num-worlds $4 --steps 100 --warmup 60 --cpu-seconds 2 \
+    --out "$OUT/$1" ${5:-}
+}
+sync_crawler() { run sync_graph 90 python3 bench/sync_check.py --tasks crawler --num-worlds 4096 --warmup 20 --steps 200 --step-graph; }
+train() { run train_graph 150 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 --step-graph; }
+case $mode in
+  tests)
+    tests
+    sync_crawler ;;
+  min)
+    tests
+    sync_crawler
+    env_sweep env_graph 120 crawler 4096 --step-graph
+    train ;;
+  full)
+    tests
+    run sync_graph 120 python3 bench/sync_check.py --tasks crawler walker-hard stepper --num-worlds 4096 --warmup 20 --steps 200 --step-graph
+    run sync_terrain 90 python3 bench/sync_check.py --tasks terraincrosser --num-worlds 4096 --warmup 20 --steps 200
+    run commit 90 python3 bench/design_commit.py --tasks crawler --num-worlds 4096 --repeats 50 --commit-repeats 10 --out "$OUT/commit"
+    env_sweep env 200 "crawler walker-hard" "1024 4096 8192"
+    env_sweep env_graph 200 "crawler walker-hard" "1024 4096 8192" --step-graph
+    train ;;
+  codesign)
+    I=${I:-3000000} T=${T:-270} R=${R:-150} G=${G:-}
+    enc=${ENC:-}
+    if [ "$R" -gt 0 ]; then
+      run rae "$R" python3 -m gecode_warp.rae --task crawler --out "$OUT/rae/crawler" --device cuda
+      [ -f "$OUT/rae/crawler/encoder.pt" ] && enc=$OUT/rae/crawler/encoder.pt
+    fi
+    [ -n "$enc" ] || { echo "no encoder: give ENC= or let the RAE run (R > 0)"; exit 1; }
+    for algo in bodygen gecode; do
+      flags=(--task crawler --num-worlds 4096 --interactions "$I" --algo "$algo" --run-dir "$OUT/runs/$algo")
+      [ "$algo" = gecode ] && flags+=(--gecode.encoder "$enc")
+      run "$algo" "$T" python3 -m gecode_warp.train "${flags[@]}" $G
+    done ;;
+  *) echo "unknown mode '$mode' (tests, min, full, codesign)"; exit 2 ;;
+esac
+for f in "$OUT"/logs/*.log; do echo "== $f"; tail -n 14 "$f"; done
+cat "$OUT/logs/summary.txt"
