@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU runs behind BENCHMARKS.md in one go, each under its own time limit, logs under $OUT/logs.
+# The GPU runs behind BENCHMARKS.md, each under its own time limit, logs under $OUT/logs (`tests`, `min`: one 10-min call).
 #   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
 #   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (<10 min)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
@@ -10,6 +10,7 @@ set -u
 mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|codesign}
 OUT=${OUT:-bench/results/gpu_evidence}
 mkdir -p "$OUT/logs"
+: > "$OUT/logs/summary.txt"  # this invocation's runs only
 run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a failure, record rc and wall time
   local name=$1 limit=$2 start=$SECONDS
   shift 2
