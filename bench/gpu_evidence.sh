@@ -11,9 +11,11 @@ mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|codesign}
 OUT=${OUT:-bench/results/gpu_evidence}
 mkdir -p "$OUT/logs"
 : > "$OUT/logs/summary.txt"  # this invocation's runs only
+ran=()
 run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a failure, record rc and wall time
   local name=$1 limit=$2 start=$SECONDS
   shift 2
+  ran+=("$name")
   timeout "$limit" "$@" > "$OUT/logs/$name.log" 2>&1
   echo "$name rc=$? $((SECONDS - start))s" | tee -a "$OUT/logs/summary.txt"
 }
@@ -56,5 +58,5 @@ case $mode in
     done ;;
   *) echo "unknown mode '$mode' (tests, min, full, codesign)"; exit 2 ;;
 esac
-for f in "$OUT"/logs/*.log; do echo "== $f"; tail -n 14 "$f"; done
+for name in "${ran[@]}"; do echo "== $OUT/logs/$name.log"; tail -n 14 "$OUT/logs/$name.log"; done
 cat "$OUT/logs/summary.txt"
