@@ -46,6 +46,11 @@ class GeCodeConfig:
   eta: float = _help("Morphogene update rate", default=0.1)
   min_hits: int = _help("minimum hits per epoch to keep an anchor (H_min)", default=5)
   top_n: int = _help("returns averaged for the sampling distribution (N_top)", default=5)
+  elimination_warmup: int | None = _help(
+    "finished episodes before anchors can be eliminated (default: one per parallel world over all ranks, since the"
+    " worlds' first episodes all start together; 0: from the first epoch)",
+    default=None,
+  )
   gene2body: bool = _help("condition the design policy on the Morphogene", default=True)
   gene2brain: bool = _help("condition the control policy on the Morphogene", default=True)
   direct_concat: bool = _help("ablation: concatenate the Morphogene itself instead of AdaConcat", default=False)

@@ -67,7 +67,13 @@ def make_learner(env: CoDesignEnv, cfg: TrainConfig) -> BodyGenPPO:
     return BodyGenPPO(env, cfg.ppo)
   g = cfg.gecode
   genes = MorphogeneConfig(
-    num_genes=g.num_genes, tau_sim=g.tau_sim, lambda_hit=g.lambda_hit, eta=g.eta, min_hits=g.min_hits, top_n=g.top_n
+    num_genes=g.num_genes,
+    tau_sim=g.tau_sim,
+    lambda_hit=g.lambda_hit,
+    eta=g.eta,
+    min_hits=g.min_hits,
+    top_n=g.top_n,
+    warmup_episodes=g.elimination_warmup,
   )
   return GeCodePPO(
     env,

@@ -1,6 +1,6 @@
-"""CUDA graphs change no numbers: the graphed env step against the eager one, graphed minibatch steps against eager
-ones (both need a CUDA device: run them on the GPU machine); optimiser states saved by a graphed run load into an eager
-one (CPU)."""
+"""CUDA graphs change no numbers: the graphed env step against the eager one (within the GPU physics' run-to-run
+noise), graphed minibatch steps against eager ones (both need a CUDA device: run them on the GPU machine); optimiser
+states saved by a graphed run load into an eager one (CPU)."""
 
 import dataclasses
 
@@ -16,30 +16,47 @@ NORMS = ("obs_norm", "design_scale", "control_scale")
 cuda_only = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
 
 
+def _step_terms(env, out) -> dict[str, torch.Tensor]:
+  """What a step hands a trainer, plus the physics state, as float tensors."""
+  obs, reward, terminated, truncated, info = out
+  terms = {"reward": reward, "terminated": terminated, "truncated": truncated, "limb_obs": obs.limb_obs}
+  terms |= {"limb_valid": obs.limb_valid, "qpos": env.qpos, "qvel": env.qvel}
+  terms |= {key: info[key] for key in ("episode_done", "episode_return", "design_committed")}
+  return {key: value.float().nan_to_num(posinf=1e30, neginf=-1e30) for key, value in terms.items()}
+
+
 @cuda_only
 @pytest.mark.parametrize("task", ["crawler", "stepper"])
 def test_graphed_env_step_matches_eager(task):
-  """40 steps (design commits, resets, terminations) of the step graph against the same env stepped eagerly."""
-  graphed = CoDesignEnv(task, 128, device="cuda", seed=1, step_graph=True)
-  eager = CoDesignEnv(task, 128, device="cuda", seed=1, cuda_graph=False)
+  """40 steps (design commits, resets, terminations) of the step graph against the same env stepped eagerly.
+
+  mujoco_warp's GPU step is not bitwise reproducible (contact order and solver sums follow atomics), and contact
+  dynamics grow those last-bit differences, so two eager envs drift apart too. Each step's graphed-vs-eager gap
+  must stay within that noise floor: below 1e-4 while the two eager envs agree, and at most 100x their largest gap
+  so far once they drift. A graph that replays stale inputs, skips a reset or repeats random draws breaks the
+  first bound within a few steps.
+  """
+  n = 128
+  graphed = CoDesignEnv(task, n, device="cuda", seed=1, step_graph=True)
+  eager = [CoDesignEnv(task, n, device="cuda", seed=1, cuda_graph=False) for _ in range(2)]
   gen = torch.Generator(device="cuda").manual_seed(0)
-  for env in (graphed, eager):
+  for env in (graphed, *eager):
     env.reset()
-  for _ in range(40):
+  floor: dict[str, float] = {}
+  rows = []
+  for t in range(40):
     actions = EnvActions(
-      topology=torch.randint(0, 3, (128, graphed.num_limbs), device="cuda", generator=gen),
-      attributes=0.3 * (2 * torch.rand(128, graphed.num_limbs, 5, device="cuda", generator=gen) - 1),
-      control=2 * torch.rand(128, graphed.num_limbs, device="cuda", generator=gen) - 1,
+      topology=torch.randint(0, 3, (n, graphed.num_limbs), device="cuda", generator=gen),
+      attributes=0.3 * (2 * torch.rand(n, graphed.num_limbs, 5, device="cuda", generator=gen) - 1),
+      control=2 * torch.rand(n, graphed.num_limbs, device="cuda", generator=gen) - 1,
     )
-    out_g, out_e = graphed.step(actions), eager.step(actions)
-    for a, b in zip(out_g[1:4], out_e[1:4], strict=True):  # reward, terminated, truncated
-      torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(out_g[0].limb_obs, out_e[0].limb_obs, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(out_g[0].limb_valid, out_e[0].limb_valid)
-    for key in ("episode_done", "episode_return", "design_committed"):
-      torch.testing.assert_close(out_g[4][key], out_e[4][key], rtol=1e-5, atol=1e-4)
-    torch.testing.assert_close(graphed.qpos, eager.qpos, rtol=1e-4, atol=1e-4)
-  assert graphed._step_graph is not None and eager._step_graph is None
+    g, a, b = (_step_terms(env, env.step(actions)) for env in (graphed, *eager))
+    for key in g:
+      gap, noise = (g[key] - a[key]).abs().max().item(), (b[key] - a[key]).abs().max().item()
+      floor[key] = max(floor.get(key, 0.0), noise)
+      rows.append(f"step {t:2d} {key:16s} graphed-eager {gap:.3e}  eager-eager {noise:.3e}")
+      assert gap <= 1e-4 + 100.0 * floor[key], "\n".join(rows[-60:])
+  assert graphed._step_graph is not None and all(env._step_graph is None for env in eager)
 
 
 def test_graphed_optimiser_state_loads_into_an_eager_run():

@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -46,7 +47,7 @@ def test_proximity_reward_threshold():
 
 
 def test_update_beta_elimination_and_sampling():
-  cfg = MorphogeneConfig(num_genes=3, min_hits=2, top_n=2, eta=0.1)
+  cfg = MorphogeneConfig(num_genes=3, min_hits=2, top_n=2, eta=0.1, warmup_episodes=0)
   genes = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
   pool = MorphogenePool(genes, cfg)
   # gene 0: hits with returns 10, 4 (codes near (1,0)); gene 1: hits 20, 2, 1; gene 2: one hit only
@@ -81,7 +82,7 @@ def test_update_beta_elimination_and_sampling():
 
 
 def test_cosine_uses_each_episodes_own_gene():
-  cfg = MorphogeneConfig(num_genes=2, min_hits=1, top_n=1)
+  cfg = MorphogeneConfig(num_genes=2, min_hits=1, top_n=1, warmup_episodes=0)
   pool = MorphogenePool(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), cfg)
   out = pool.update(torch.tensor([1]), torch.tensor([[1.0, 0.0]]), torch.tensor([3.0]), torch.tensor([True]))
   assert out["hits"].tolist() == [0, 0]
@@ -89,9 +90,29 @@ def test_cosine_uses_each_episodes_own_gene():
 
 
 def test_an_epoch_without_finished_episodes_changes_nothing():
-  cfg = MorphogeneConfig(num_genes=3)
+  cfg = MorphogeneConfig(num_genes=3, warmup_episodes=0)
   pool = MorphogenePool(torch.eye(3)[:, :2] + 0.1, cfg)
   before = {k: v.clone() for k, v in pool.state_dict().items()}
   pool.update(torch.zeros(4, dtype=torch.long), torch.ones(4, 2), torch.ones(4), torch.zeros(4, dtype=torch.bool))
   for k, v in pool.state_dict().items():
     assert torch.equal(v, before[k])
+
+
+def test_no_anchor_is_eliminated_before_the_warmup_episodes():
+  """Five anchors, 10 finished episodes with 1 hit each per epoch (< H_min 5): kept while fewer than 25 episodes have
+  finished, judged (all but the best-ranked eliminated) in the epoch that reaches 25."""
+  cfg = MorphogeneConfig(num_genes=5, min_hits=5, warmup_episodes=25)
+  genes = torch.eye(5)
+  pool = MorphogenePool(genes, cfg)
+  gi = torch.arange(10) % 5
+  codes, valid = genes[gi], torch.ones(10, dtype=torch.bool)
+  returns = torch.arange(10.0)
+  for epoch in range(3):
+    out = pool.update(gi, codes, returns, valid)
+    assert out["hits"].tolist() == [2] * 5 and pool.finished.item() == 10 * (epoch + 1)
+    assert out["eliminated"].sum().item() == (4 if epoch == 2 else 0)
+  assert pool.alive.tolist() == [False, False, False, False, True]  # most hits tie; gene 4 has the best q (6.5)
+  with pytest.raises(ValueError, match="warmup_episodes must be >= 0, got -1"):
+    MorphogeneConfig(warmup_episodes=-1)
+  with pytest.raises(ValueError, match="resolved warmup_episodes"):
+    MorphogenePool(genes, MorphogeneConfig(num_genes=5, warmup_episodes=None))

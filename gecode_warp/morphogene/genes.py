@@ -17,7 +17,13 @@ from torch import nn
 
 @dataclass(frozen=True, kw_only=True)
 class MorphogeneConfig:
-  """GeCode's co-design hyper-parameters [13.6]."""
+  """GeCode's co-design hyper-parameters [13.6].
+
+  `warmup_episodes`: finished episodes (cumulative) the pool must have seen before it eliminates anchors. The paper's
+  sequential samplers finish many episodes in every epoch; N parallel worlds start theirs together, so their first
+  epochs finish only a few, the shortest, episodes, whose hit counts would eliminate all anchors but one at once.
+  `GeCodePPO` resolves None to the number of parallel worlds; 0 judges from the first epoch (the paper's rule).
+  """
 
   num_genes: int = 5
   tau_sim: float = 0.4
@@ -26,6 +32,11 @@ class MorphogeneConfig:
   min_hits: int = 5
   top_n: int = 5
   temperature: float = 1.0
+  warmup_episodes: int | None = None
+
+  def __post_init__(self):
+    if self.warmup_episodes is not None and self.warmup_episodes < 0:
+      raise ValueError(f"warmup_episodes must be >= 0, got {self.warmup_episodes}")
 
 
 class AdaConcat(nn.Module):
@@ -74,17 +85,21 @@ def proximity_reward(codes: torch.Tensor, genes: torch.Tensor, cfg: MorphogeneCo
 class MorphogenePool(nn.Module):
   """N_G Morphogene anchors with their sampling distribution (buffers: they checkpoint).
 
-  Buffers: genes [N_G, g], alive [N_G] bool, probs [N_G] (0 for eliminated anchors).
+  Buffers: genes [N_G, g], alive [N_G] bool, probs [N_G] (0 for eliminated anchors), finished [] int64 (episodes
+  seen so far, for `cfg.warmup_episodes`).
   """
 
   def __init__(self, initial: torch.Tensor, cfg: MorphogeneConfig):
     super().__init__()
     if initial.dim() != 2 or initial.shape[0] != cfg.num_genes:
       raise ValueError(f"initial genes must be [{cfg.num_genes}, g], got {list(initial.shape)}")
+    if cfg.warmup_episodes is None:
+      raise ValueError("the pool needs a resolved warmup_episodes (GeCodePPO sets it to the number of worlds)")
     self.cfg = cfg
     self.register_buffer("genes", initial.clone().float())
     self.register_buffer("alive", torch.ones(cfg.num_genes, dtype=torch.bool, device=initial.device))
     self.register_buffer("probs", torch.full((cfg.num_genes,), 1.0 / cfg.num_genes, device=initial.device))
+    self.register_buffer("finished", torch.zeros((), dtype=torch.int64, device=initial.device))
 
   def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """[n] int64 anchor indices drawn from `probs` (Gumbel-max: no host sync)."""
@@ -131,11 +146,13 @@ class MorphogenePool(nn.Module):
     q = torch.where(finite, top, 0.0).sum(1) / finite.sum(1).clamp_min(1)
     # eliminate anchors with fewer than H_min hits, never the last: keep the most hits (ties: higher q)
     keep = self.alive & (counts >= cfg.min_hits)
-    rank = torch.where(self.alive, counts.float() * 1e12 + q.clamp(-1e11, 1e11), -math.inf)
-    fallback = torch.zeros_like(keep).scatter_(0, rank.argmax().reshape(1), True)
+    most = torch.where(self.alive, counts, -1).max()
+    best = torch.where(self.alive & (counts == most), q, -math.inf).argmax()
+    fallback = torch.zeros_like(keep).scatter_(0, best.reshape(1), True)
     keep = torch.where(keep.any(), keep, fallback)
-    # an epoch in which no episode finished carries no evidence: keep the pool as it is
-    keep = torch.where(valid.any(), keep, self.alive)
+    # an epoch in which no episode finished carries no evidence, nor do those before `warmup_episodes`: keep the pool
+    self.finished += valid.sum()
+    keep = torch.where(valid.any() & (self.finished >= cfg.warmup_episodes), keep, self.alive)
     eliminated = self.alive & ~keep
     logits = torch.where(keep, q / cfg.temperature, -math.inf)
     self.probs.copy_(torch.where(valid.any(), torch.softmax(logits, 0), self.probs))

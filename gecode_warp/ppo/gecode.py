@@ -11,6 +11,8 @@ elimination, softmax sampling). All of it runs on the device without host synchr
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from .. import distributed
@@ -29,7 +31,7 @@ class GeCodePPO(BodyGenPPO):
   Args:
     env, cfg: as for `BodyGenPPO`.
     encoder: the frozen RAE encoder of the task (`load_encoder`).
-    genes: pool hyper-parameters.
+    genes: pool hyper-parameters (`warmup_episodes=None`: the number of parallel worlds over all ranks).
     gene2body / gene2brain: condition the design / control stacks (ablations turn one off).
     direct_concat: Direct-Concat ablation instead of AdaConcat.
     update_genes: move and eliminate anchors each epoch (off: the `--no-gene-update` ablation).
@@ -54,8 +56,10 @@ class GeCodePPO(BodyGenPPO):
     stages = (0, 1) * gene2body + (2,) * gene2brain
     code_dim = encoder.config.code_dim
     super().__init__(env, cfg, GeneConditioning(code_dim, stages=tuple(stages), direct=direct_concat))
-    self.encoder, self.gene_cfg, self.update_genes = encoder, genes, update_genes
     dev, n, H = env.device, env.num_worlds, self.horizon
+    if genes.warmup_episodes is None:  # one finished episode per parallel world, over all ranks
+      genes = dataclasses.replace(genes, warmup_episodes=n * distributed.world_size())
+    self.encoder, self.gene_cfg, self.update_genes = encoder, genes, update_genes
     self.generator = torch.Generator(device=dev).manual_seed(seed)
     initial = self.encode(env.space.random(genes.num_genes, self.generator))  # anchors from the latent space
     self.pool = MorphogenePool(initial, genes).to(dev)
