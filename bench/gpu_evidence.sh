@@ -5,7 +5,7 @@
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 270), R= (RAE seconds, 150; 0 skips it),
-# ENC= (encoder used when the RAE is skipped or cut off) and G= (extra train flags, e.g. "--step-graph --ppo.cuda-graphs").
+# ENC= (encoder used when the RAE is skipped or cut off) and G= (extra train flags, e.g. "--step-graph").
 set -u
 mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|codesign}
 OUT=${OUT:-bench/results/gpu_evidence}

@@ -27,8 +27,7 @@ class PPOConfig:
   minibatch: int = _help("minibatch size; each pass is shuffled, then ordered by stage", default=2048)
   batch: int = _help("transitions per epoch (num_worlds x horizon; the horizon is derived)", default=50_000)
   cuda_graphs: bool = _help(
-    "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only; opt-in until checked on a GPU)",
-    default=False,
+    "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only)", default=True
   )
 
 
