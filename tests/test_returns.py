@@ -64,3 +64,24 @@ def test_two_short_episodes_of_one_world_in_one_rollout_are_both_kept():
     (10.0, 7.0),
     (11.0, 7.0),
   ]
+
+
+def test_single_stage_values_match_the_per_state_critic():
+  """`_values` with one stage for all states (only its network runs) equals the all-stage path with that stage."""
+  from gecode_warp.config import PPOConfig
+  from gecode_warp.env import STAGE_CONTROL, STAGE_TOPOLOGY, CoDesignEnv
+  from gecode_warp.ppo.bodygen import BodyGenPPO
+
+  env = CoDesignEnv("cheetah", 6)
+  ppo = BodyGenPPO(env, PPOConfig(batch=60, minibatch=32, passes=1))
+  env.reset()
+  ppo.collect()
+  ppo.control_scale.var.fill_(4.0)  # std 2
+  ppo.design_scale.var.fill_(9.0)  # std 3
+  s = ppo.store
+  rows, index, valid, gene = (s[k].flatten(0, 1) for k in ("rows", "index", "valid_rows", "gene"))
+  for stage in (STAGE_TOPOLOGY, STAGE_CONTROL):
+    per_state = torch.full(rows.shape[:1], stage, dtype=torch.int64)
+    one = ppo._values(rows, index, valid, stage, gene)
+    torch.testing.assert_close(one, ppo._values(rows, index, valid, per_state, gene), rtol=1e-6, atol=1e-6)
+    assert one.shape == (rows.shape[0],) and one.abs().sum() > 0

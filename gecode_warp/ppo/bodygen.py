@@ -210,10 +210,15 @@ class BodyGenPPO:
     return stats
 
   # ------------------------------------------------------------------------------------ update
-  def _values(self, rows, index, valid, stage, gene) -> torch.Tensor:
-    """Critic values in return units ([M]), each state scaled by its stage's tracker."""
+  def _values(self, rows, index, valid, stage: torch.Tensor | int, gene) -> torch.Tensor:
+    """Critic values in return units ([M]), each state scaled by its stage's tracker. `stage` is [M] int64 (every
+    stage network runs on every state, no host sync) or one stage for all M states (only its network runs)."""
     with torch.no_grad():
-      v = self.critic(self.obs_norm(rows), index, valid, stage, self._g(gene))
+      rows, gene = self.obs_norm(rows), self._g(gene)
+      if isinstance(stage, int):
+        scale = self.control_scale if stage == STAGE_CONTROL else self.design_scale
+        return self.critic.stage_value(stage, rows, index, valid, gene) * (scale.std.float() + 1e-8)
+      v = self.critic(rows, index, valid, stage, gene)
     sigma = torch.where(stage == STAGE_CONTROL, self.control_scale.std, self.design_scale.std).float()
     return v * (sigma + 1e-8)
 
@@ -229,14 +234,12 @@ class BodyGenPPO:
       [s["valid_rows"][:H].flatten(0, 1) & control_valid[:, None], ready["valid_rows"] & design_valid[:, None]]
     )
     self.obs_norm.update(rows_all.flatten(0, 1), row_keep.flatten())
-    flat = lambda k: s[k].flatten(0, 1)  # noqa: E731
+    flat = lambda k: s[k].flatten(0, 1)  # noqa: E731  (the H + 1 states of rows, index, valid_rows, stage, gene)
     now = lambda k: s[k][:H].flatten(0, 1)  # noqa: E731
-    nxt = lambda k: s[k][1:].flatten(0, 1)  # noqa: E731
-    value = self._values(now("rows"), now("index"), now("valid_rows"), now("stage"), now("gene")).view(H, n)
-    after = self._values(nxt("rows"), nxt("index"), nxt("valid_rows"), nxt("stage"), nxt("gene")).view(H, n)
-    control = torch.full((H * n,), STAGE_CONTROL, dtype=torch.int64, device=value.device)
+    values = self._values(flat("rows"), flat("index"), flat("valid_rows"), flat("stage"), flat("gene")).view(H + 1, n)
+    value, after = values[:H], values[1:]
     at_final = self._values(  # a finished episode's last state, under that episode's gene
-      flat("final_rows"), flat("final_index"), flat("final_valid"), control, now("gene")
+      flat("final_rows"), flat("final_index"), flat("final_valid"), STAGE_CONTROL, now("gene")
     ).view(H, n)
     next_value = torch.where(s["done"], at_final, after)
     adv, target = control_gae(s["reward"], value, next_value, s["terminated"], s["done"], cfg.gamma, cfg.gae_lambda)

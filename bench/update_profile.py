@@ -1,0 +1,135 @@
+"""Where the PPO update's time goes: one minibatch step per stage, timed and profiled by kernel.
+
+Collects `--epochs` epochs of `BodyGenPPO` on the env (BodyGen's settings), builds the batch, then times
+`--steps` eager minibatch steps (critic and actor: forward, backward, gradient clip, Adam) of `--minibatch` states
+of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores), and prints:
+
+1. a table of ms per minibatch step by stage and precision, with the implied update s/epoch at BodyGen's 10 passes
+   and the `build_batch` time (critic values of every state under all three stage stacks);
+2. the top kernels (device time) of `--profile-steps` control-stage steps at the first precision.
+
+    python bench/update_profile.py --task crawler --num-worlds 4096
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import torch
+import warp as wp
+from torch.profiler import ProfilerActivity, profile
+
+wp.config.log_level = wp.LOG_WARNING
+
+from gecode_warp.config import PPOConfig  # noqa: E402
+from gecode_warp.env import CoDesignEnv  # noqa: E402
+from gecode_warp.ppo.bodygen import Batch, BodyGenPPO  # noqa: E402
+
+_STAGE_NAMES = ("topology", "attribute", "control")
+
+
+def sync(device: torch.device) -> None:
+  if device.type == "cuda":
+    torch.cuda.synchronize(device)
+
+
+def stage_minibatch(batch: Batch, stage: int, size: int) -> Batch | None:
+  """The first `size` trainable states of `stage` (None when the batch holds fewer)."""
+  idx = torch.nonzero(batch.valid & (batch.stage == stage)).flatten()
+  return batch.take(idx[:size]) if idx.numel() >= size else None
+
+
+def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int) -> float:
+  """ms per eager minibatch step on `mb` (all states in `stage`)."""
+  parts = [(stage, 0, mb.stage.shape[0])]
+  for _ in range(warmup):
+    ppo._minibatch_step(mb, parts)
+  sync(mb.stage.device)
+  t0 = time.perf_counter()
+  for _ in range(steps):
+    ppo._minibatch_step(mb, parts)
+  sync(mb.stage.device)
+  return (time.perf_counter() - t0) / steps * 1e3
+
+
+def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int) -> str:
+  """Markdown table of the `top` operators/kernels by self device time (self CPU time without CUDA)."""
+  cuda = mb.stage.device.type == "cuda"
+  activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+  parts = [(2, 0, mb.stage.shape[0])]
+  with profile(activities=activities) as prof:
+    for _ in range(steps):
+      ppo._minibatch_step(mb, parts)
+    sync(mb.stage.device)
+  events = [e for e in prof.key_averages() if (e.self_device_time_total if cuda else e.self_cpu_time_total) > 0]
+  self_time = (lambda e: e.self_device_time_total) if cuda else (lambda e: e.self_cpu_time_total)
+  events.sort(key=self_time, reverse=True)
+  total = sum(self_time(e) for e in events)
+  lines = [f"| kernel ({'device' if cuda else 'cpu'} self time) | calls/step | ms/step | share |", "|---|---|---|---|"]
+  for e in events[:top]:
+    name = e.key if len(e.key) <= 90 else e.key[:87] + "..."
+    lines.append(
+      f"| `{name}` | {e.count / steps:.0f} | {self_time(e) / steps / 1e3:.3f} | {self_time(e) / total:.1%} |"
+    )
+  lines.append(f"| all {len(events)} | - | {total / steps / 1e3:.3f} | 100% |")
+  return "\n".join(lines)
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--task", default="crawler")
+  parser.add_argument("--num-worlds", type=int, default=4096)
+  parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+  parser.add_argument("--epochs", type=int, default=2, help="epochs collected before the batch is built")
+  parser.add_argument("--batch", type=int, default=50_000)
+  parser.add_argument("--minibatch", type=int, default=2048)
+  parser.add_argument("--steps", type=int, default=30, help="timed minibatch steps per stage and precision")
+  parser.add_argument("--warmup", type=int, default=5)
+  parser.add_argument("--profile-steps", type=int, default=10)
+  parser.add_argument("--top", type=int, default=15, help="kernels listed")
+  parser.add_argument("--matmul", nargs="+", choices=["highest", "high"], default=["highest", "high"])
+  args = parser.parse_args()
+  env = CoDesignEnv(args.task, args.num_worlds, device=args.device)
+  env.reset()
+  ppo = BodyGenPPO(env, PPOConfig(batch=args.batch, minibatch=args.minibatch, cuda_graphs=False))
+  for _ in range(args.epochs):
+    ppo.collect()
+    batch = ppo.build_batch()
+  sync(env.device)
+  t0 = time.perf_counter()
+  ppo.build_batch()
+  sync(env.device)
+  build_s = time.perf_counter() - t0
+  name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
+  minibatches = {st: stage_minibatch(batch, st, args.minibatch) for st in range(3)}
+  steps_per_update = 10 * (int(batch.valid.sum()) // args.minibatch)
+  print(
+    "| task | worlds | device | matmul | minibatch | ms/step topology | ms/step attribute | ms/step control |"
+    " update s/epoch at control rate | build_batch s |\n|---|---|---|---|---|---|---|---|---|---|"
+  )
+  previous = torch.get_float32_matmul_precision()
+  try:
+    for precision in args.matmul:
+      torch.set_float32_matmul_precision(precision)
+      ms = {
+        st: time_steps(ppo, mb, st, args.steps, args.warmup) if mb is not None else math.nan
+        for st, mb in minibatches.items()
+      }
+      cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
+      print(
+        f"| {args.task} | {args.num_worlds} | {name} | {precision} | {args.minibatch} | {cells} |"
+        f" {ms[2] * steps_per_update / 1e3:.2f} | {build_s:.3f} |",
+        flush=True,
+      )
+    torch.set_float32_matmul_precision(args.matmul[0])
+    if minibatches[2] is not None:
+      print(f"\ncontrol-stage minibatch step, matmul {args.matmul[0]}, {args.profile_steps} steps:\n")
+      print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top))
+  finally:
+    torch.set_float32_matmul_precision(previous)
+
+
+if __name__ == "__main__":
+  main()
