@@ -3,11 +3,12 @@
 #   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
 #   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (<10 min)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
-#   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds
-# codesign reads I= (interactions per run, 3e6), T= (seconds per run, 270), R= (RAE seconds, 150; 0 skips it),
+#   bash bench/gpu_evidence.sh update    where the PPO update's time goes (minibatch steps by stage and matmul precision)
+#   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
+# codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off) and G= (extra train flags, e.g. "--step-graph").
 set -u
-mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|codesign}
+mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|codesign}
 OUT=${OUT:-bench/results/gpu_evidence}
 mkdir -p "$OUT/logs"
 : > "$OUT/logs/summary.txt"  # this invocation's runs only
@@ -19,7 +20,7 @@ run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a fai
   timeout "$limit" "$@" > "$OUT/logs/$name.log" 2>&1
   echo "$name rc=$? $((SECONDS - start))s" | tee -a "$OUT/logs/summary.txt"
 }
-tests() { run tests 180 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
+tests() { run tests 240 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
 env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
   run "$1" "$2" python3 bench/env_throughput.py --tasks $3 --num-worlds $4 --steps 100 --warmup 60 --cpu-seconds 2 \
     --out "$OUT/$1" ${5:-}
@@ -43,8 +44,10 @@ case $mode in
     env_sweep env 200 "crawler walker-hard" "1024 4096 8192"
     env_sweep env_graph 200 "crawler walker-hard" "1024 4096 8192" --step-graph
     train ;;
+  update)
+    run update 240 python3 bench/update_profile.py --task crawler --num-worlds 4096 ;;
   codesign)
-    I=${I:-3000000} T=${T:-270} R=${R:-150} G=${G:-}
+    I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-}
     enc=${ENC:-}
     if [ "$R" -gt 0 ]; then
       run rae "$R" python3 -m gecode_warp.rae --task crawler --out "$OUT/rae/crawler" --device cuda
@@ -56,7 +59,7 @@ case $mode in
       [ "$algo" = gecode ] && flags+=(--gecode.encoder "$enc")
       run "$algo" "$T" python3 -m gecode_warp.train "${flags[@]}" $G
     done ;;
-  *) echo "unknown mode '$mode' (tests, min, full, codesign)"; exit 2 ;;
+  *) echo "unknown mode '$mode' (tests, min, full, update, codesign)"; exit 2 ;;
 esac
 for name in "${ran[@]}"; do echo "== $OUT/logs/$name.log"; tail -n 14 "$OUT/logs/$name.log"; done
 cat "$OUT/logs/summary.txt"
