@@ -9,7 +9,10 @@ import torch
 
 from gecode_warp.config import PPOConfig
 from gecode_warp.env import CoDesignEnv, EnvActions
+from gecode_warp.morphogene.genes import MorphogeneConfig
+from gecode_warp.morphogene.rae import MorphologyEncoder, RAEConfig
 from gecode_warp.ppo.bodygen import BodyGenPPO
+from gecode_warp.ppo.gecode import GeCodePPO
 from gecode_warp.ppo.minibatch_graphs import WARMUP
 
 NORMS = ("obs_norm", "design_scale", "control_scale")
@@ -77,14 +80,23 @@ def test_graphed_optimiser_state_loads_into_an_eager_run():
   assert any(not torch.equal(a, b) for a, b in zip(before, ppo.critic.parameters(), strict=True))
 
 
+def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
+  """BodyGen's learner, or GeCode's with an untrained encoder (the update does not depend on its training)."""
+  if algo == "bodygen":
+    return BodyGenPPO(env, cfg)
+  encoder = MorphologyEncoder(env.num_limbs, RAEConfig(), env.spec.name).to(env.device).eval().requires_grad_(False)
+  return GeCodePPO(env, cfg, encoder, MorphogeneConfig())
+
+
 @cuda_only
-def test_graphed_update_matches_eager():
+@pytest.mark.parametrize("algo", ["bodygen", "gecode"])
+def test_graphed_update_matches_eager(algo):
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
   cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True)
   torch.manual_seed(0)
-  graphed = BodyGenPPO(env, cfg)
-  eager = BodyGenPPO(env, dataclasses.replace(cfg, cuda_graphs=False))
+  graphed = _learner(algo, env, cfg)
+  eager = _learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False))
   assert graphed.graphs is not None and eager.graphs is None
   for epoch in range(2):  # the second update replays graphs captured in the first
     graphed.collect()
