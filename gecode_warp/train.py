@@ -40,6 +40,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
   if worlds < 1:
     raise ValueError(f"num_worlds must be >= 1, got {worlds}")
   gecode = cfg.gecode
+  if gecode.elimination_warmup is not None and gecode.elimination_warmup < 0:
+    raise ValueError(f"gecode.elimination_warmup must be >= 0, got {gecode.elimination_warmup}")
   if cfg.algo == "gecode":
     encoder = gecode.encoder or f"runs/rae/{cfg.task}/encoder.pt"
     if not Path(encoder).is_file():
