@@ -99,8 +99,8 @@ def test_an_epoch_without_finished_episodes_changes_nothing():
 
 
 def test_no_anchor_is_eliminated_before_the_warmup_episodes():
-  """Five anchors, 10 finished episodes with 1 hit each per epoch (< H_min 5): kept while fewer than 25 episodes have
-  finished, judged (all but the best-ranked eliminated) in the epoch that reaches 25."""
+  """Five anchors, 10 finished episodes per epoch, 2 hits per anchor (< H_min 5): all kept while fewer than 25
+  episodes have finished, judged (all but the best-ranked eliminated) in the epoch that reaches 25."""
   cfg = MorphogeneConfig(num_genes=5, min_hits=5, warmup_episodes=25)
   genes = torch.eye(5)
   pool = MorphogenePool(genes, cfg)
