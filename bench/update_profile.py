@@ -2,11 +2,13 @@
 
 Collects `--epochs` epochs of `BodyGenPPO` on the env (BodyGen's settings), builds the batch, then times
 `--steps` eager minibatch steps (critic and actor: forward, backward, gradient clip, Adam) of `--minibatch` states
-of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores), and prints:
+of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores) and each row
+layout in `--rows` ("padded": all B x L rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`),
+and prints:
 
-1. a table of ms per minibatch step by stage and precision, with the implied update s/epoch at BodyGen's 10 passes
-   and the `build_batch` time (critic values of every state under all three stage stacks);
-2. the top kernels (device time) of `--profile-steps` control-stage steps at the first precision.
+1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10
+   passes, the mean valid rows per state and the `build_batch` time;
+2. the top kernels (device time) of `--profile-steps` control-stage steps at the first precision and layout.
 
     python bench/update_profile.py --task crawler --num-worlds 4096
 """
@@ -41,8 +43,16 @@ def stage_minibatch(batch: Batch, stage: int, size: int) -> Batch | None:
   return batch.take(idx[:size]) if idx.numel() >= size else None
 
 
-def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int) -> float:
-  """ms per eager minibatch step on `mb` (all states in `stage`)."""
+def use_layout(ppo: BodyGenPPO, mb: Batch, layout: str) -> None:
+  """Set the learner's row capacity for `mb`: None (padded) or its valid rows rounded up as an update would."""
+  ppo._capacity = None
+  if layout == "packed":
+    ppo._set_capacity(int(mb.valid_rows.sum()))
+
+
+def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int, layout: str) -> float:
+  """ms per eager minibatch step on `mb` (all states in `stage`) with `layout` rows."""
+  use_layout(ppo, mb, layout)
   parts = [(stage, 0, mb.stage.shape[0])]
   for _ in range(warmup):
     ppo._minibatch_step(mb, parts)
@@ -54,8 +64,9 @@ def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int) 
   return (time.perf_counter() - t0) / steps * 1e3
 
 
-def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int) -> str:
+def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str) -> str:
   """Markdown table of the `top` operators/kernels by self device time (self CPU time without CUDA)."""
+  use_layout(ppo, mb, layout)
   cuda = mb.stage.device.type == "cuda"
   activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
   parts = [(2, 0, mb.stage.shape[0])]
@@ -90,6 +101,7 @@ def main() -> None:
   parser.add_argument("--profile-steps", type=int, default=10)
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--matmul", nargs="+", choices=["highest", "high"], default=["highest", "high"])
+  parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded", "packed"])
   args = parser.parse_args()
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device)
   env.reset()
@@ -105,28 +117,33 @@ def main() -> None:
   name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
   minibatches = {st: stage_minibatch(batch, st, args.minibatch) for st in range(3)}
   steps_per_update = 10 * (int(batch.valid.sum()) // args.minibatch)
+  mean_rows = batch.valid_rows[batch.valid].sum(1).float().mean().item()
   print(
-    "| task | worlds | device | matmul | minibatch | ms/step topology | ms/step attribute | ms/step control |"
-    " update s/epoch at control rate | build_batch s |\n|---|---|---|---|---|---|---|---|---|---|"
+    "| task | worlds | device | matmul | rows | minibatch | ms/step topology | ms/step attribute | ms/step control |"
+    " update s/epoch at control rate | valid rows per state | build_batch s |"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
   previous = torch.get_float32_matmul_precision()
   try:
     for precision in args.matmul:
       torch.set_float32_matmul_precision(precision)
-      ms = {
-        st: time_steps(ppo, mb, st, args.steps, args.warmup) if mb is not None else math.nan
-        for st, mb in minibatches.items()
-      }
-      cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
-      print(
-        f"| {args.task} | {args.num_worlds} | {name} | {precision} | {args.minibatch} | {cells} |"
-        f" {ms[2] * steps_per_update / 1e3:.2f} | {build_s:.3f} |",
-        flush=True,
-      )
+      for layout in args.rows:
+        ms = {
+          st: time_steps(ppo, mb, st, args.steps, args.warmup, layout) if mb is not None else math.nan
+          for st, mb in minibatches.items()
+        }
+        cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
+        print(
+          f"| {args.task} | {args.num_worlds} | {name} | {precision} | {layout} | {args.minibatch} | {cells} |"
+          f" {ms[2] * steps_per_update / 1e3:.2f} | {mean_rows:.1f} of {env.num_limbs} | {build_s:.3f} |",
+          flush=True,
+        )
     torch.set_float32_matmul_precision(args.matmul[0])
     if minibatches[2] is not None:
-      print(f"\ncontrol-stage minibatch step, matmul {args.matmul[0]}, {args.profile_steps} steps:\n")
-      print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top))
+      print(
+        f"\ncontrol-stage minibatch step, matmul {args.matmul[0]}, {args.rows[0]} rows, {args.profile_steps} steps:\n"
+      )
+      print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top, args.rows[0]))
   finally:
     torch.set_float32_matmul_precision(previous)
 

@@ -29,6 +29,10 @@ class PPOConfig:
   cuda_graphs: bool = _help(
     "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only)", default=True
   )
+  pack_rows: bool = _help(
+    "run the update's per-row transformer layers on valid limb rows only (same numbers; opt-in until timed on a GPU)",
+    default=False,
+  )
 
 
 @dataclass(kw_only=True)

@@ -65,11 +65,11 @@ def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
 
 
 @cuda_only
-@pytest.mark.parametrize("algo", ["bodygen", "gecode"])
-def test_graphed_update_matches_eager(algo):
+@pytest.mark.parametrize(("algo", "pack_rows"), [("bodygen", False), ("gecode", False), ("bodygen", True)])
+def test_graphed_update_matches_eager(algo, pack_rows):
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
-  cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True)
+  cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows)
   torch.manual_seed(0)
   graphed = _learner(algo, env, cfg)
   eager = _learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False))

@@ -123,22 +123,29 @@ class BodyGenPolicy(nn.Module):
     return torch.cat([obs_rows[..., : self.max_depth], obs_rows[..., -NUM_ATTRIBUTES:]], dim=-1)
 
   def distribution(
-    self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, gene: torch.Tensor | None = None
+    self,
+    stage: int,
+    obs_rows: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    gene: torch.Tensor | None = None,
+    capacity: int | None = None,
   ) -> Distribution:
     """Per-limb distribution of `stage`'s actions, batch shape [B, L] (padded rows included, to be masked).
 
     Topology: Categorical over 3 classes; attributes: Independent Normal over 5 dims; control: scalar Normal.
-    `gene` [B, g] is each state's Morphogene (needed when the stage's stack is gene-conditioned).
+    `gene` [B, g] is each state's Morphogene (needed when the stage's stack is gene-conditioned); `capacity` packs
+    the stack's per-row layers onto the valid rows (`LimbTransformer`).
     """
     cond = _condition(self, stage, gene, index)
     if stage == STAGE_TOPOLOGY:
-      logits = self.topology_head(self.topology(self.design_rows(obs_rows), index, valid, cond))
+      logits = self.topology_head(self.topology(self.design_rows(obs_rows), index, valid, cond, capacity))
       return Categorical(logits=logits, validate_args=False)
     if stage == STAGE_ATTRIBUTE:
-      mean = self.attribute_head(self.attribute(self.design_rows(obs_rows), index, valid, cond))
+      mean = self.attribute_head(self.attribute(self.design_rows(obs_rows), index, valid, cond, capacity))
       return Independent(Normal(mean, self.attribute_log_std.exp(), validate_args=False), 1, validate_args=False)
     if stage == STAGE_CONTROL:
-      mean = self.control_head(self.control(obs_rows, index, valid, cond)).squeeze(-1)
+      mean = self.control_head(self.control(obs_rows, index, valid, cond, capacity)).squeeze(-1)
       return Normal(mean, self.control_log_std.exp(), validate_args=False)
     raise ValueError(f"stage {stage} not in {STAGES}")
 
@@ -165,10 +172,11 @@ class BodyGenPolicy(nn.Module):
     valid: torch.Tensor,
     action: torch.Tensor,
     gene: torch.Tensor | None = None,
+    capacity: int | None = None,
   ) -> tuple[torch.Tensor, torch.Tensor]:
     """([B] log-probability, [B] entropy) of states that are all in `stage`, for their stage action part
-    (topology [B, L], attributes [B, L, 5] or control [B, L]); no host sync."""
-    dist = self.distribution(stage, obs_rows, index, valid, gene)
+    (topology [B, L], attributes [B, L, 5] or control [B, L]); no host sync. `capacity`: see `distribution`."""
+    dist = self.distribution(stage, obs_rows, index, valid, gene, capacity)
     return _valid_sum(dist.log_prob(action), valid), _valid_sum(dist.entropy(), valid)
 
   def log_prob(
@@ -267,11 +275,18 @@ class BodyGenCritic(nn.Module):
     )
 
   def stage_value(
-    self, stage: int, obs_rows: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, gene: torch.Tensor | None = None
+    self,
+    stage: int,
+    obs_rows: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    gene: torch.Tensor | None = None,
+    capacity: int | None = None,
   ) -> torch.Tensor:
-    """[B] value of every state under `stage`'s network (`gene` [B, g] when it is gene-conditioned)."""
+    """[B] value of every state under `stage`'s network (`gene` [B, g] when it is gene-conditioned; `capacity`
+    packs the stack's per-row layers onto the valid rows, see `LimbTransformer`)."""
     cond = _condition(self, stage, gene, index)
-    root = self.stacks[stage](obs_rows, index, valid, cond)[:, 0]
+    root = self.stacks[stage](obs_rows, index, valid, cond, capacity)[:, 0]
     return self.heads[stage](root).squeeze(-1)
 
   def forward(

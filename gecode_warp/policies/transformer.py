@@ -4,6 +4,11 @@ Tokens are the limbs of one robot (rows in creation order, padded to L). Attenti
 (no tree mask); topology enters only through the learned path-index embedding, so apart from it the stack is
 permutation-equivariant over rows. Padded rows never reach a valid row: they are masked out as keys, and their own
 outputs are zeroed, so they also receive no gradient.
+
+With a row `capacity`, the per-row layers (input projection, LayerNorms, QKV map, MLP) run on the valid rows only,
+packed into [capacity, W]; only attention runs on the padded [B, L, L] layout. The valid rows' outputs are those of
+the padded computation (padded rows reach no valid row either way), at a fraction of the work when robots have far
+fewer limbs than L.
 """
 
 from __future__ import annotations
@@ -27,17 +32,50 @@ class _Block(nn.Module):
     self.mlp = nn.Sequential(nn.Linear(width, mlp), nn.SiLU(), nn.Linear(mlp, width))
     self.scale = width**-0.5
 
-  def forward(self, x: torch.Tensor, key_padding: torch.Tensor) -> torch.Tensor:
-    """x: [B, L, W]; key_padding: [B, L] bool, True on padded rows. Returns [B, L, W].
+  def forward(self, x: torch.Tensor, key_padding: torch.Tensor, packing: RowPacking | None = None) -> torch.Tensor:
+    """x: [B, L, W], or [capacity, W] packed rows with `packing`; key_padding: [B, L] bool, True on padded rows.
+    Returns x's shape.
 
     Padded keys get the dtype's lowest finite score rather than -inf, so their weight is exactly 0 next to any valid
     key and a row with no valid key at all gets finite (uniform) weights instead of NaN.
     """
-    q, k, v = self.qkv(self.attn_norm(x)).chunk(3, dim=-1)
+    qkv = self.qkv(self.attn_norm(x))
+    q, k, v = (qkv if packing is None else packing.unpack(qkv)).chunk(3, dim=-1)
     scores = (q @ k.transpose(-1, -2)) * self.scale  # [B, L, L]
     scores = scores.masked_fill(key_padding[:, None, :], torch.finfo(scores.dtype).min)
-    x = x + scores.softmax(dim=-1) @ v
+    attended = scores.softmax(dim=-1) @ v
+    x = x + (attended if packing is None else packing.pack(attended))
     return x + self.mlp(self.mlp_norm(x))
+
+
+class RowPacking:
+  """The valid rows of a [B, L] batch in row-major order, packed into `capacity` slots (unused slots: a zero row).
+
+  `capacity` must be at least valid.sum() (the caller knows it without a host sync); surplus valid rows would be
+  dropped.
+
+  Args:
+    valid: [B, L] bool.
+    capacity: number of packed slots.
+  """
+
+  def __init__(self, valid: torch.Tensor, capacity: int):
+    self.shape = valid.shape
+    flat = valid.flatten()
+    n = flat.numel()
+    slot = torch.where(flat, torch.cumsum(flat, 0) - 1, capacity).clamp_max(capacity)
+    source = torch.full((capacity + 1,), n, dtype=torch.int64, device=valid.device)  # n: the zero row
+    self.index = source.scatter(0, slot, torch.arange(n, device=valid.device))[:capacity]  # [capacity]
+
+  def pack(self, x: torch.Tensor) -> torch.Tensor:
+    """[B, L, C] -> [capacity, C]."""
+    rows = torch.cat([x.reshape(-1, x.shape[-1]), x.new_zeros(1, x.shape[-1])])
+    return rows.index_select(0, self.index)
+
+  def unpack(self, packed: torch.Tensor) -> torch.Tensor:
+    """[capacity, C] -> [B, L, C], zeros on the rows not packed."""
+    rows = packed.new_zeros(self.shape.numel() + 1, packed.shape[-1]).index_copy(0, self.index, packed)
+    return rows[:-1].view(*self.shape, packed.shape[-1])
 
 
 class LimbTransformer(nn.Module):
@@ -66,7 +104,12 @@ class LimbTransformer(nn.Module):
     self.blocks = nn.ModuleList(_Block(width, mlp) for _ in range(depth))
 
   def forward(
-    self, x: torch.Tensor, index: torch.Tensor, valid: torch.Tensor, cond: torch.Tensor | None = None
+    self,
+    x: torch.Tensor,
+    index: torch.Tensor,
+    valid: torch.Tensor,
+    cond: torch.Tensor | None = None,
+    capacity: int | None = None,
   ) -> torch.Tensor:
     """Per-limb features.
 
@@ -75,16 +118,20 @@ class LimbTransformer(nn.Module):
       index: [B, L] int64 path index, in [0, num_index).
       valid: [B, L] bool, the row holds a limb.
       cond: [B, L, cond_dim] float condition, given exactly when cond_dim > 0.
+      capacity: run the per-row layers on the valid rows only, packed into this many slots (at least valid.sum(),
+        see `RowPacking`); None runs them on all B * L rows.
 
     Returns:
       [B, L, W] features, 0 on padded rows.
     """
     if (cond is None) != (self.cond_dim == 0):
       raise ValueError(f"cond must be given exactly when cond_dim > 0 (cond_dim={self.cond_dim})")
-    h = self.input(x) + self.index_embedding(index)
-    if cond is not None:
-      h = self.reproject(torch.cat([h, cond], dim=-1))
     padding = ~valid
+    packing = None if capacity is None else RowPacking(valid, capacity)
+    rows = (lambda t: t) if packing is None else packing.pack  # noqa: E731
+    h = self.input(rows(x)) + self.index_embedding(rows(index[..., None]).squeeze(-1))
+    if cond is not None:
+      h = self.reproject(torch.cat([h, rows(cond)], dim=-1))
     for block in self.blocks:
-      h = block(h, padding)
-    return h.masked_fill(padding[..., None], 0.0)
+      h = block(h, padding, packing)
+    return h.masked_fill(padding[..., None], 0.0) if packing is None else packing.unpack(h)

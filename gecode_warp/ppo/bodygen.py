@@ -7,7 +7,8 @@ observation normaliser is updated once per epoch with the batch's rows, values a
 return trackers scale the targets, advantages are standardised per kind, and each of the passes
 shuffles the batch, orders it by stage and takes one critic and one actor step per minibatch.
 The only host transfer of an update is one [3] tensor of per-stage state counts, from which every
-minibatch's stage slices follow. On CUDA (one process), single-stage minibatch steps replay CUDA
+minibatch's stage slices follow (with `pack_rows`, one [4] tensor: the counts and the most valid rows
+any minibatch holds, the capacity into which the minibatch steps pack their per-row layers). On CUDA (one process), single-stage minibatch steps replay CUDA
 graphs (`MinibatchGraphs`).
 """
 
@@ -74,6 +75,7 @@ class BodyGenPPO:
     self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr, capturable=graphs, fused=True)
     self._loss_sum = torch.zeros(len(_LOSSES), device=dev)  # summed over an update's minibatch steps
     self.graphs = MinibatchGraphs(self._minibatch_step, cfg.minibatch) if graphs else None
+    self._capacity: int | None = None  # packed rows per minibatch step (`cfg.pack_rows`), set by each update
     n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
     self.horizon = max(1, math.ceil(cfg.batch / n))
     if cfg.minibatch > self.horizon * n:
@@ -273,14 +275,22 @@ class BodyGenPPO:
     cfg = self.cfg
     dev = batch.stage.device
     key = torch.where(batch.valid, batch.stage, len(_STAGES))
-    counts = torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)].cpu().tolist()  # the one host transfer
+    orders = []  # every pass's shuffle, ordered by stage
+    for _ in range(cfg.passes):
+      perm = torch.randperm(key.shape[0], device=dev)
+      orders.append(perm[torch.sort(key[perm], stable=True).indices])
+    host = torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)]
+    if cfg.pack_rows:
+      host = torch.cat([host, self._row_capacity(batch, orders)[None]])
+    host = host.cpu().tolist()  # the one host transfer
+    counts = host[: len(_STAGES)]
+    if cfg.pack_rows:
+      self._set_capacity(host[-1])
     total = sum(counts)
     num_minibatches = distributed.min_over_ranks(total // cfg.minibatch, dev)  # every rank steps together
     starts = [sum(counts[:s]) for s in _STAGES]
     self._loss_sum.zero_()
-    for _ in range(cfg.passes):
-      perm = torch.randperm(key.shape[0], device=dev)
-      order = perm[torch.sort(key[perm], stable=True).indices]
+    for order in orders:
       for m in range(num_minibatches):
         lo, hi = m * cfg.minibatch, (m + 1) * cfg.minibatch
         parts = [(st, max(lo, starts[st]) - lo, min(hi, starts[st] + counts[st]) - lo) for st in _STAGES]
@@ -291,6 +301,21 @@ class BodyGenPPO:
           self._minibatch_step(batch.take(order[lo:hi]), parts)
     mean = self._loss_sum / max(cfg.passes * num_minibatches, 1)
     return dict(zip(_LOSSES, mean.unbind(), strict=True))
+
+  def _row_capacity(self, batch: Batch, orders: list[torch.Tensor]) -> torch.Tensor:
+    """[] int64: the most valid rows any minibatch of these orders holds (an upper bound for every step's states)."""
+    rows = batch.valid_rows.sum(1)
+    size = self.cfg.minibatch
+    whole = batch.stage.shape[0] // size * size
+    return torch.stack([rows[order[:whole]].view(-1, size).sum(1).max() for order in orders]).max()
+
+  def _set_capacity(self, rows: int) -> None:
+    """Pack the minibatch steps' rows into `rows` slots, rounded up to a multiple of the minibatch size so that it
+    changes rarely; a change drops the captured graphs, which baked in the old capacity."""
+    capacity = -(-rows // self.cfg.minibatch) * self.cfg.minibatch
+    if capacity != self._capacity and self.graphs is not None:
+      self.graphs.clear()
+    self._capacity = capacity
 
   def load_optimizers(self, policy_state: dict, value_state: dict) -> None:
     """Load the two Adam states (saved with or without CUDA graphs) and drop graphs captured on the old ones."""
@@ -310,7 +335,7 @@ class BodyGenPPO:
     log_probs, entropies = [], []
     for st, a, b in parts:
       lp, ent = self.policy.stage_log_prob(
-        st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b])
+        st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b]), self._capacity
       )
       log_probs.append(lp)
       entropies.append(ent)
@@ -324,7 +349,7 @@ class BodyGenPPO:
   def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts) -> torch.Tensor:
     pred = torch.cat(
       [
-        self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]))
+        self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]), self._capacity)
         for st, a, b in parts
       ]
     )

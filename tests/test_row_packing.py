@@ -1,0 +1,71 @@
+"""Packed per-row layers change no numbers: the transformer on valid rows only against the padded one, and a PPO
+update with `pack_rows` against one without."""
+
+import dataclasses
+
+import torch
+
+from gecode_warp.config import PPOConfig
+from gecode_warp.env import CoDesignEnv
+from gecode_warp.policies import LimbTransformer
+from gecode_warp.policies.transformer import RowPacking
+from gecode_warp.ppo.bodygen import BodyGenPPO
+
+
+def test_row_packing_round_trip():
+  valid = torch.tensor([[True, True, False], [True, False, False]])
+  packing = RowPacking(valid, 5)
+  assert packing.index.tolist() == [0, 1, 3, 6, 6]  # then the zero row (index B * L = 6) in the unused slots
+  x = torch.arange(6.0).view(2, 3, 1) + 1
+  packed = packing.pack(x)
+  assert packed.squeeze(-1).tolist() == [1.0, 2.0, 4.0, 0.0, 0.0]
+  assert packing.unpack(packed).squeeze(-1).tolist() == [[1.0, 2.0, 0.0], [4.0, 0.0, 0.0]]
+
+
+def test_packed_transformer_matches_padded_forward_and_gradients():
+  g = torch.Generator().manual_seed(0)
+  b, n = 8, 9
+  valid = torch.arange(n) < torch.randint(1, n + 1, (b,), generator=g)[:, None]
+  x = torch.randn(b, n, 11, generator=g, dtype=torch.float64)
+  index = torch.randint(0, 256, (b, n), generator=g)
+  cond = torch.randn(b, n, 4, generator=g, dtype=torch.float64)
+  for cond_dim in (0, 4):
+    torch.manual_seed(1)
+    net = LimbTransformer(11, cond_dim=cond_dim).double()
+    c = cond if cond_dim else None
+    for capacity in (int(valid.sum()), int(valid.sum()) + 5):
+      padded, packed = net(x, index, valid, c), net(x, index, valid, c, capacity)
+      torch.testing.assert_close(packed, padded, rtol=0, atol=1e-12)
+      weights = torch.randn(padded.shape, generator=g, dtype=torch.float64)
+      grads = [torch.autograd.grad((out * weights).sum(), list(net.parameters())) for out in (padded, packed)]
+      for a, p in zip(*grads, strict=True):
+        torch.testing.assert_close(p, a, rtol=0, atol=1e-10)
+
+
+def test_packed_update_matches_padded():
+  """Two updates of crawler (design and control minibatches, some mixed) with and without `pack_rows`."""
+  env = CoDesignEnv("crawler", 8, seed=0)
+  env.reset()
+  cfg = PPOConfig(batch=160, minibatch=32, passes=2)
+  torch.manual_seed(0)
+  padded = BodyGenPPO(env, cfg)
+  packed = BodyGenPPO(env, dataclasses.replace(cfg, pack_rows=True))
+  for name in ("policy", "critic"):
+    getattr(packed, name).load_state_dict(getattr(padded, name).state_dict())
+  for epoch in range(2):
+    padded.collect()
+    batch = padded.build_batch()
+    for name in ("obs_norm", "design_scale", "control_scale"):
+      getattr(packed, name).load_state_dict(getattr(padded, name).state_dict())
+    results = []
+    for ppo in (padded, packed):
+      torch.manual_seed(epoch)
+      results.append(ppo.update(batch))
+    for key, value in results[0].items():
+      torch.testing.assert_close(results[1][key], value, rtol=1e-4, atol=1e-5, msg=key)
+    for net in ("policy", "critic"):
+      for a, p in zip(getattr(padded, net).parameters(), getattr(packed, net).parameters(), strict=True):
+        torch.testing.assert_close(p, a, rtol=1e-4, atol=1e-5)  # float32 sums in another order, then Adam
+  rows = batch.valid_rows.sum(1)
+  assert padded._capacity is None and packed._capacity % cfg.minibatch == 0
+  assert cfg.minibatch <= packed._capacity < cfg.minibatch * env.num_limbs and int(rows.max()) < env.num_limbs
