@@ -78,6 +78,10 @@ class RowPacking:
     return rows[:-1].view(*self.shape, packed.shape[-1])
 
 
+def _same(x: torch.Tensor) -> torch.Tensor:
+  return x
+
+
 class LimbTransformer(nn.Module):
   """Input projection + path-index embedding, then `depth` pre-LN blocks; no final LN.
 
@@ -128,7 +132,7 @@ class LimbTransformer(nn.Module):
       raise ValueError(f"cond must be given exactly when cond_dim > 0 (cond_dim={self.cond_dim})")
     padding = ~valid
     packing = None if capacity is None else RowPacking(valid, capacity)
-    rows = (lambda t: t) if packing is None else packing.pack  # noqa: E731
+    rows = _same if packing is None else packing.pack
     h = self.input(rows(x)) + self.index_embedding(rows(index[..., None]).squeeze(-1))
     if cond is not None:
       h = self.reproject(torch.cat([h, rows(cond)], dim=-1))
