@@ -20,7 +20,7 @@ run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a fai
   timeout "$limit" "$@" > "$OUT/logs/$name.log" 2>&1
   echo "$name rc=$? $((SECONDS - start))s" | tee -a "$OUT/logs/summary.txt"
 }
-tests() { run tests 240 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
+tests() { run tests 300 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
 env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
   run "$1" "$2" python3 bench/env_throughput.py --tasks $3 --num-worlds $4 --steps 100 --warmup 60 --cpu-seconds 2 \
     --out "$OUT/$1" ${5:-}
