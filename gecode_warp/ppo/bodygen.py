@@ -8,8 +8,8 @@ return trackers scale the targets, advantages are standardised per kind, and eac
 shuffles the batch, orders it by stage and takes one critic and one actor step per minibatch.
 The only host transfer of an update is one [3] tensor of per-stage state counts, from which every
 minibatch's stage slices follow (with `pack_rows`, one [4] tensor: the counts and the most valid rows
-any minibatch holds, the capacity into which the minibatch steps pack their per-row layers). On CUDA (one process), single-stage minibatch steps replay CUDA
-graphs (`MinibatchGraphs`).
+any minibatch holds, the capacity into which the minibatch steps pack their per-row layers). On CUDA
+(one process), single-stage minibatch steps replay CUDA graphs (`MinibatchGraphs`).
 """
 
 from __future__ import annotations
@@ -219,7 +219,7 @@ class BodyGenPPO:
       rows, gene = self.obs_norm(rows), self._g(gene)
       if isinstance(stage, int):
         scale = self.control_scale if stage == STAGE_CONTROL else self.design_scale
-        return self.critic.stage_value(stage, rows, index, valid, gene) * (scale.std.float() + 1e-8)
+        return scale.unscale(self.critic.stage_value(stage, rows, index, valid, gene))
       v = self.critic(rows, index, valid, stage, gene)
     sigma = torch.where(stage == STAGE_CONTROL, self.control_scale.std, self.design_scale.std).float()
     return v * (sigma + 1e-8)
@@ -279,13 +279,13 @@ class BodyGenPPO:
     for _ in range(cfg.passes):
       perm = torch.randperm(key.shape[0], device=dev)
       orders.append(perm[torch.sort(key[perm], stable=True).indices])
-    host = torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)]
+    needed = [torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)]]
     if cfg.pack_rows:
-      host = torch.cat([host, self._row_capacity(batch, orders)[None]])
-    host = host.cpu().tolist()  # the one host transfer
-    counts = host[: len(_STAGES)]
-    if cfg.pack_rows:
-      self._set_capacity(host[-1])
+      needed.append(self._row_capacity(batch, orders)[None])
+    host = torch.cat(needed).cpu().tolist()  # the one host transfer
+    counts, rows = host[: len(_STAGES)], host[len(_STAGES) :]
+    if rows:
+      self._set_capacity(rows[0])
     total = sum(counts)
     num_minibatches = distributed.min_over_ranks(total // cfg.minibatch, dev)  # every rank steps together
     starts = [sum(counts[:s]) for s in _STAGES]
