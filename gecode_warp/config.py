@@ -74,6 +74,11 @@ class TrainConfig:
     "replay each env step from one CUDA graph (CUDA only, not TerrainCrosser; opt-in until checked on a GPU)",
     default=False,
   )
+  matmul: Literal["highest", "high"] = _help(
+    "float32 matmul precision of the networks: highest (full fp32) or high (TF32 tensor cores on CUDA GPUs that have"
+    " them; no effect on CPU)",
+    default="highest",
+  )
   seed: int = _help("random seed", default=0)
   interactions: int = _help("total environment transitions to train for", default=50_000_000)
   run_dir: str = _help("directory of this run (config, checkpoints, TensorBoard events)", default="runs/default")

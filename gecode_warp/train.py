@@ -96,6 +96,7 @@ class Trainer:
   def __init__(self, cfg: TrainConfig):
     self.cfg = cfg = resolve(cfg)
     self.rank = distributed.rank()
+    torch.set_float32_matmul_precision(cfg.matmul)
     torch.manual_seed(cfg.seed)  # identical networks on every rank
     self.env = CoDesignEnv(
       cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed + 1000 * self.rank, step_graph=cfg.step_graph

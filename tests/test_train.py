@@ -53,7 +53,24 @@ def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
 
 def test_deterministic_evaluation_exports_designs(tmp_path, capsys):
   run = tmp_path / "run"
-  main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "1", "--eval-episodes", "2"])
+  flags = [
+    "--interactions",
+    "60",
+    "--run-dir",
+    str(run),
+    "--eval-every",
+    "1",
+    "--eval-episodes",
+    "2",
+    "--matmul",
+    "high",
+  ]
+  try:
+    main(ARGS + flags)
+    assert torch.get_float32_matmul_precision() == "high"
+  finally:
+    torch.set_float32_matmul_precision("highest")
+  assert json.loads((run / "config.json").read_text())["matmul"] == "high"
   assert "deterministic return" in capsys.readouterr().out
   main(["--eval", str(run / CHECKPOINT), "--eval-episodes", "3"])
   out = capsys.readouterr().out
