@@ -3,7 +3,8 @@
 #   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
 #   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (<10 min)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
-#   bash bench/gpu_evidence.sh update    where the PPO update's time goes (minibatch steps by stage and matmul precision)
+#   bash bench/gpu_evidence.sh update    where the PPO update's time goes (minibatch steps by stage and matmul precision),
+#                                        then train throughput with each precision and row layout
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off) and G= (extra train flags, e.g. "--step-graph").
@@ -45,7 +46,9 @@ case $mode in
     env_sweep env_graph 200 "crawler walker-hard" "1024 4096 8192" --step-graph
     train ;;
   update)
-    run update 240 python3 bench/update_profile.py --task crawler --num-worlds 4096 ;;
+    run update 240 python3 bench/update_profile.py --task crawler --num-worlds 4096
+    run train_variants 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
+      --step-graph --update-modes graphs --matmul highest high --rows padded packed ;;
   codesign)
     I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-}
     enc=${ENC:-}

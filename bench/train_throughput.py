@@ -4,7 +4,8 @@ Runs `--epochs` epochs of `BodyGenPPO` (BodyGen's PPO settings: batch 50 000, mi
 10 passes) after `--warmup` epochs, timing `collect()` and `build_batch() + update()` with
 device synchronisation around each, and extrapolates the wall-clock of a 50 M-interaction run
 (target on one H100: at most 20 minutes). On CUDA it measures the update both with CUDA-graphed
-minibatch steps and fully eager (the baseline), each with fresh networks on the same env.
+minibatch steps and fully eager (the baseline), each with fresh networks on the same env, for every
+float32 matmul precision in `--matmul` and row layout in `--rows` (`--ppo.pack-rows`).
 
     python bench/train_throughput.py --task crawler --num-worlds 4096
 """
@@ -12,6 +13,7 @@ minibatch steps and fully eager (the baseline), each with fresh networks on the 
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import torch
@@ -44,6 +46,8 @@ def main() -> None:
   parser.add_argument(
     "--update-modes", nargs="+", choices=["graphs", "eager"], default=None, help="default: both on CUDA, eager on CPU"
   )
+  parser.add_argument("--matmul", nargs="+", choices=["highest", "high"], default=["highest"])
+  parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded"])
   args = parser.parse_args()
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, step_graph=args.step_graph)
@@ -51,12 +55,20 @@ def main() -> None:
   name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
   env_graph = env.graph_mode or "-"
   print(
-    "| task | worlds | device | env graph | update | horizon | rollout s/epoch | update s/epoch | steps/s (rollout) |"
-    " steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|---|"
+    "| task | worlds | device | env graph | update | matmul | rows | horizon | rollout s/epoch | update s/epoch |"
+    " steps/s (rollout) | steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
-  for mode in modes:
-    cfg = PPOConfig(batch=args.batch, minibatch=args.minibatch, passes=args.passes, cuda_graphs=mode == "graphs")
-    measure(args, env, BodyGenPPO(env, cfg), f"| {args.task} | {args.num_worlds} | {name} | {env_graph} | {mode} ")
+  for mode, precision, rows in itertools.product(modes, args.matmul, args.rows):
+    torch.set_float32_matmul_precision(precision)
+    cfg = PPOConfig(
+      batch=args.batch,
+      minibatch=args.minibatch,
+      passes=args.passes,
+      cuda_graphs=mode == "graphs",
+      pack_rows=rows == "packed",
+    )
+    row = f"| {args.task} | {args.num_worlds} | {name} | {env_graph} | {mode} | {precision} | {rows} "
+    measure(args, env, BodyGenPPO(env, cfg), row)
 
 
 def measure(args: argparse.Namespace, env: CoDesignEnv, ppo: BodyGenPPO, row: str) -> None:
