@@ -7,7 +7,8 @@
 #                                        then train throughput with each precision and row layout
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
-# ENC= (encoder used when the RAE is skipped or cut off) and G= (extra train flags, e.g. "--step-graph").
+# ENC= (encoder used when the RAE is skipped or cut off), G= (extra train flags, e.g. "--step-graph") and RT= (tasks
+# whose RAE is trained after the runs, e.g. "walker-hard").
 set -u
 mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|codesign}
 OUT=${OUT:-bench/results/gpu_evidence}
@@ -50,10 +51,11 @@ case $mode in
     run train_variants 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
       --step-graph --update-modes graphs --matmul highest high --rows padded packed ;;
   codesign)
-    I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-}
+    I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-} RT=${RT:-}
     enc=${ENC:-}
+    rae() { run "rae_$1" "$R" python3 -m gecode_warp.rae --task "$1" --out "$OUT/rae/$1" --device cuda; }
     if [ "$R" -gt 0 ]; then
-      run rae "$R" python3 -m gecode_warp.rae --task crawler --out "$OUT/rae/crawler" --device cuda
+      rae crawler
       [ -f "$OUT/rae/crawler/encoder.pt" ] && enc=$OUT/rae/crawler/encoder.pt
     fi
     [ -n "$enc" ] || { echo "no encoder: give ENC= or let the RAE run (R > 0)"; exit 1; }
@@ -61,7 +63,8 @@ case $mode in
       flags=(--task crawler --num-worlds 4096 --interactions "$I" --algo "$algo" --run-dir "$OUT/runs/$algo")
       [ "$algo" = gecode ] && flags+=(--gecode.encoder "$enc")
       run "$algo" "$T" python3 -m gecode_warp.train "${flags[@]}" $G
-    done ;;
+    done
+    for task in $RT; do rae "$task"; done ;;
   *) echo "unknown mode '$mode' (tests, min, full, update, codesign)"; exit 2 ;;
 esac
 for name in "${ran[@]}"; do echo "== $OUT/logs/$name.log"; tail -n 14 "$OUT/logs/$name.log"; done
