@@ -2,13 +2,14 @@
 
 Collects `--epochs` epochs of `BodyGenPPO` on the env (BodyGen's settings), builds the batch, then times
 `--steps` eager minibatch steps (critic and actor: forward, backward, gradient clip, Adam) of `--minibatch` states
-of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores) and each row
-layout in `--rows` ("padded": all B x L rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`),
-and prints:
+of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores, "bf16": the
+step under bfloat16 autocast, which training does not offer) and each row layout in `--rows` ("padded": all B x L
+rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`), and prints:
 
 1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10
    passes, the mean valid rows per state and the `build_batch` time;
-2. the top kernels (device time) of `--profile-steps` control-stage steps at the first precision and layout.
+2. the top kernels (device time) of `--profile-steps` control-stage steps at the first and at the last precision
+   and layout.
 
     python bench/update_profile.py --task crawler --num-worlds 4096
 """
@@ -16,6 +17,7 @@ and prints:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import time
 
@@ -50,6 +52,18 @@ def use_layout(ppo: BodyGenPPO, mb: Batch, layout: str) -> None:
     ppo._set_capacity(int(mb.valid_rows.sum()))
 
 
+@contextlib.contextmanager
+def precision(name: str, device: torch.device):
+  """Matmuls at `name`: a float32 matmul precision, or "bf16" (TF32 matmuls under bfloat16 autocast)."""
+  previous = torch.get_float32_matmul_precision()
+  torch.set_float32_matmul_precision("high" if name == "bf16" else name)
+  try:
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=name == "bf16"):
+      yield
+  finally:
+    torch.set_float32_matmul_precision(previous)
+
+
 def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int, layout: str) -> float:
   """ms per eager minibatch step on `mb` (all states in `stage`) with `layout` rows."""
   use_layout(ppo, mb, layout)
@@ -70,6 +84,8 @@ def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str) 
   cuda = mb.stage.device.type == "cuda"
   activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
   parts = [(2, 0, mb.stage.shape[0])]
+  for _ in range(2):  # warm this layout and precision up outside the profile
+    ppo._minibatch_step(mb, parts)
   with profile(activities=activities) as prof:
     for _ in range(steps):
       ppo._minibatch_step(mb, parts)
@@ -100,7 +116,7 @@ def main() -> None:
   parser.add_argument("--warmup", type=int, default=5)
   parser.add_argument("--profile-steps", type=int, default=10)
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
-  parser.add_argument("--matmul", nargs="+", choices=["highest", "high"], default=["highest", "high"])
+  parser.add_argument("--matmul", nargs="+", choices=["highest", "high", "bf16"], default=["highest", "high", "bf16"])
   parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded", "packed"])
   args = parser.parse_args()
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device)
@@ -123,29 +139,25 @@ def main() -> None:
     " update s/epoch at control rate | valid rows per state | build_batch s |"
     "\n|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
-  previous = torch.get_float32_matmul_precision()
-  try:
-    for precision in args.matmul:
-      torch.set_float32_matmul_precision(precision)
-      for layout in args.rows:
+  for matmul in args.matmul:
+    for layout in args.rows:
+      with precision(matmul, env.device):
         ms = {
           st: time_steps(ppo, mb, st, args.steps, args.warmup, layout) if mb is not None else math.nan
           for st, mb in minibatches.items()
         }
-        cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
-        print(
-          f"| {args.task} | {args.num_worlds} | {name} | {precision} | {layout} | {args.minibatch} | {cells} |"
-          f" {ms[2] * steps_per_update / 1e3:.2f} | {mean_rows:.1f} of {env.num_limbs} | {build_s:.3f} |",
-          flush=True,
-        )
-    torch.set_float32_matmul_precision(args.matmul[0])
-    if minibatches[2] is not None:
+      cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
       print(
-        f"\ncontrol-stage minibatch step, matmul {args.matmul[0]}, {args.rows[0]} rows, {args.profile_steps} steps:\n"
+        f"| {args.task} | {args.num_worlds} | {name} | {matmul} | {layout} | {args.minibatch} | {cells} |"
+        f" {ms[2] * steps_per_update / 1e3:.2f} | {mean_rows:.1f} of {env.num_limbs} | {build_s:.3f} |",
+        flush=True,
       )
-      print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top, args.rows[0]))
-  finally:
-    torch.set_float32_matmul_precision(previous)
+  if minibatches[2] is None:
+    return
+  for matmul, layout in dict.fromkeys([(args.matmul[0], args.rows[0]), (args.matmul[-1], args.rows[-1])]):
+    print(f"\ncontrol-stage minibatch step, matmul {matmul}, {layout} rows, {args.profile_steps} steps:\n")
+    with precision(matmul, env.device):
+      print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top, layout))
 
 
 if __name__ == "__main__":
