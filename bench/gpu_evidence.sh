@@ -4,7 +4,8 @@
 #   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (<10 min)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
 #   bash bench/gpu_evidence.sh update    where the PPO update's time goes (minibatch steps by stage and matmul precision),
-#                                        then train throughput with each precision and row layout
+#                                        then train throughput with each precision and row layout, then the env
+#                                        step's device time by kernel against the raw physics
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off), G= (extra train flags, e.g. "--step-graph") and RT= (tasks
@@ -49,7 +50,8 @@ case $mode in
   update)
     run update 240 python3 bench/update_profile.py --task crawler --num-worlds 4096
     run train_variants 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
-      --step-graph --update-modes graphs --matmul highest high --rows padded packed ;;
+      --step-graph --update-modes graphs --matmul highest high --rows padded packed
+    run env_profile 90 python3 bench/env_profile.py --tasks crawler walker-hard --num-worlds 4096 ;;
   codesign)
     I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-} RT=${RT:-}
     enc=${ENC:-}
