@@ -6,12 +6,13 @@
 #   bash bench/gpu_evidence.sh update    where the PPO update's time goes (minibatch steps by stage and matmul precision),
 #                                        then train throughput with each precision and row layout, then the env
 #                                        step's device time by kernel against the raw physics
+#   bash bench/gpu_evidence.sh core      tests, then update (one 10-min call on a fresh machine, if the tests take <4 min)
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off), G= (extra train flags, e.g. "--step-graph") and RT= (tasks
 # whose RAE is trained after the runs, e.g. "walker-hard").
 set -u
-mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|codesign}
+mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|core|codesign}
 OUT=${OUT:-bench/results/gpu_evidence}
 mkdir -p "$OUT/logs"
 : > "$OUT/logs/summary.txt"  # this invocation's runs only
@@ -23,12 +24,18 @@ run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a fai
   timeout "$limit" "$@" > "$OUT/logs/$name.log" 2>&1
   echo "$name rc=$? $((SECONDS - start))s" | tee -a "$OUT/logs/summary.txt"
 }
-tests() { run tests 300 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
+tests() { run tests 240 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
 env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
   run "$1" "$2" python3 bench/env_throughput.py --tasks $3 --num-worlds $4 --steps 100 --warmup 60 --cpu-seconds 2 \
     --out "$OUT/$1" ${5:-}
 }
 sync_crawler() { run sync_graph 90 python3 bench/sync_check.py --tasks crawler --num-worlds 4096 --warmup 20 --steps 200 --step-graph; }
+update() {
+  run update 150 python3 bench/update_profile.py --task crawler --num-worlds 4096
+  run train_variants 150 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
+    --step-graph --update-modes graphs --matmul highest high --rows padded packed
+  run env_profile 90 python3 bench/env_profile.py --tasks crawler walker-hard --num-worlds 4096
+}
 train() { run train_graph 150 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 --step-graph; }
 case $mode in
   tests)
@@ -48,10 +55,10 @@ case $mode in
     env_sweep env_graph 200 "crawler walker-hard" "1024 4096 8192" --step-graph
     train ;;
   update)
-    run update 240 python3 bench/update_profile.py --task crawler --num-worlds 4096
-    run train_variants 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
-      --step-graph --update-modes graphs --matmul highest high --rows padded packed
-    run env_profile 90 python3 bench/env_profile.py --tasks crawler walker-hard --num-worlds 4096 ;;
+    update ;;
+  core)
+    tests
+    update ;;
   codesign)
     I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-} RT=${RT:-}
     enc=${ENC:-}
@@ -67,7 +74,7 @@ case $mode in
       run "$algo" "$T" python3 -m gecode_warp.train "${flags[@]}" $G
     done
     for task in $RT; do rae "$task"; done ;;
-  *) echo "unknown mode '$mode' (tests, min, full, update, codesign)"; exit 2 ;;
+  *) echo "unknown mode '$mode' (tests, min, full, update, core, codesign)"; exit 2 ;;
 esac
 for name in "${ran[@]}"; do echo "== $OUT/logs/$name.log"; tail -n 14 "$OUT/logs/$name.log"; done
 cat "$OUT/logs/summary.txt"
