@@ -1,5 +1,5 @@
-"""Packed per-row layers change no numbers: the transformer on valid rows only against the padded one, and a PPO
-update with `pack_rows` against one without."""
+"""Row-saving paths change no numbers: the transformer on valid rows only against the padded one, its root-only
+output against the root row of the full one, and a PPO update with `pack_rows` against one without."""
 
 import dataclasses
 
@@ -40,6 +40,26 @@ def test_packed_transformer_matches_padded_forward_and_gradients():
       grads = [torch.autograd.grad((out * weights).sum(), list(net.parameters())) for out in (padded, packed)]
       for a, p in zip(*grads, strict=True):
         torch.testing.assert_close(p, a, rtol=0, atol=1e-10)
+
+
+def test_root_only_output_matches_the_full_root_row():
+  g = torch.Generator().manual_seed(2)
+  b, n = 8, 9
+  valid = torch.arange(n) < torch.randint(1, n + 1, (b,), generator=g)[:, None]
+  x = torch.randn(b, n, 11, generator=g, dtype=torch.float64)
+  index = torch.randint(0, 256, (b, n), generator=g)
+  torch.manual_seed(3)
+  net = LimbTransformer(11).double()
+  weights = torch.randn(b, 64, generator=g, dtype=torch.float64)
+  full = net(x, index, valid)[:, 0]
+  full_grads = torch.autograd.grad((full * weights).sum(), list(net.parameters()))
+  for capacity in (None, int(valid.sum()) + 3):
+    root = net(x, index, valid, capacity=capacity, root_only=True)
+    assert root.shape == (b, 64)
+    torch.testing.assert_close(root, full, rtol=0, atol=1e-12)
+    grads = torch.autograd.grad((root * weights).sum(), list(net.parameters()))
+    for a, r in zip(full_grads, grads, strict=True):
+      torch.testing.assert_close(r, a, rtol=0, atol=1e-10)
 
 
 def test_packed_update_matches_padded():

@@ -259,7 +259,7 @@ class BodyGenCritic(nn.Module):
   """One value network per stage: a stack on the full row, then a per-limb MLP 64 -> 512 -> 256 (tanh after each)
   and a 0.1-scaled Linear(256 -> 1); the state value is the output at the root row [12.2].
 
-  Only the root row's output is used, so the MLP is evaluated on that row alone.
+  Only the root row's output is used, so the stack's last block and the MLP are evaluated on that row alone.
   """
 
   def __init__(self, spec: TaskSpec, genes: GeneConditioning | None = None):
@@ -286,7 +286,7 @@ class BodyGenCritic(nn.Module):
     """[B] value of every state under `stage`'s network (`gene` [B, g] when it is gene-conditioned; `capacity`
     packs the stack's per-row layers onto the valid rows, see `LimbTransformer`)."""
     cond = _condition(self, stage, gene, index)
-    root = self.stacks[stage](obs_rows, index, valid, cond, capacity)[:, 0]
+    root = self.stacks[stage](obs_rows, index, valid, cond, capacity, root_only=True)
     return self.heads[stage](root).squeeze(-1)
 
   def forward(

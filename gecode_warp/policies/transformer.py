@@ -9,6 +9,10 @@ With a row `capacity`, the per-row layers (input projection, LayerNorms, QKV map
 packed into [capacity, W]; only attention runs on the padded [B, L, L] layout. The valid rows' outputs are those of
 the padded computation (padded rows reach no valid row either way), at a fraction of the work when robots have far
 fewer limbs than L.
+
+With `root_only` the stack returns the root row's features alone, and its last block computes only what they need:
+keys and values of every row, but the query, the attention output and the MLP of the root row (the critic reads
+nothing else).
 """
 
 from __future__ import annotations
@@ -34,25 +38,39 @@ class _Block(nn.Module):
 
   def forward(self, x: torch.Tensor, key_padding: torch.Tensor, packing: RowPacking | None = None) -> torch.Tensor:
     """x: [B, L, W], or [capacity, W] packed rows with `packing`; key_padding: [B, L] bool, True on padded rows.
-    Returns x's shape.
+    Returns x's shape."""
+    qkv = self.qkv(self.attn_norm(x))
+    q, k, v = (qkv if packing is None else packing.unpack(qkv)).chunk(3, dim=-1)
+    attended = self._attend(q, k, v, key_padding)
+    x = x + (attended if packing is None else packing.pack(attended))
+    return x + self.mlp(self.mlp_norm(x))
+
+  def forward_root(self, x: torch.Tensor, key_padding: torch.Tensor, packing: RowPacking | None = None) -> torch.Tensor:
+    """The block's output at each robot's root row only, [B, W] (x and key_padding as in `forward`)."""
+    width = x.shape[-1]
+    kv = nn.functional.linear(self.attn_norm(x), self.qkv.weight[width:], self.qkv.bias[width:])
+    k, v = (kv if packing is None else packing.unpack(kv)).chunk(2, dim=-1)
+    root = x[:, 0] if packing is None else x[packing.root]  # [B, W]
+    q = nn.functional.linear(self.attn_norm(root), self.qkv.weight[:width], self.qkv.bias[:width])
+    root = root + self._attend(q[:, None], k, v, key_padding)[:, 0]
+    return root + self.mlp(self.mlp_norm(root))
+
+  def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_padding: torch.Tensor) -> torch.Tensor:
+    """Single-head attention of queries q [B, Q, W] over keys and values [B, L, W]; returns [B, Q, W].
 
     Padded keys get the dtype's lowest finite score rather than -inf, so their weight is exactly 0 next to any valid
     key and a row with no valid key at all gets finite (uniform) weights instead of NaN.
     """
-    qkv = self.qkv(self.attn_norm(x))
-    q, k, v = (qkv if packing is None else packing.unpack(qkv)).chunk(3, dim=-1)
-    scores = (q @ k.transpose(-1, -2)) * self.scale  # [B, L, L]
+    scores = (q @ k.transpose(-1, -2)) * self.scale  # [B, Q, L]
     scores = scores.masked_fill(key_padding[:, None, :], torch.finfo(scores.dtype).min)
-    attended = scores.softmax(dim=-1) @ v
-    x = x + (attended if packing is None else packing.pack(attended))
-    return x + self.mlp(self.mlp_norm(x))
+    return scores.softmax(dim=-1) @ v
 
 
 class RowPacking:
   """The valid rows of a [B, L] batch in row-major order, packed into `capacity` slots (unused slots: a zero row).
 
   `capacity` must be at least valid.sum() (the caller knows it without a host sync); surplus valid rows would be
-  dropped.
+  dropped. `root` [B] int64 is the slot of each robot's row 0 (which must be valid).
 
   Args:
     valid: [B, L] bool.
@@ -66,6 +84,7 @@ class RowPacking:
     slot = torch.where(flat, torch.cumsum(flat, 0) - 1, capacity).clamp_max(capacity)
     source = torch.full((capacity + 1,), n, dtype=torch.int64, device=valid.device)  # n: the zero row
     self.index = source.scatter(0, slot, torch.arange(n, device=valid.device))[:capacity]  # [capacity]
+    self.root = slot.view(valid.shape)[:, 0]
 
   def pack(self, x: torch.Tensor) -> torch.Tensor:
     """[B, L, C] -> [capacity, C]."""
@@ -100,6 +119,8 @@ class LimbTransformer(nn.Module):
     self, d_in: int, width: int = 64, depth: int = 3, mlp: int = 256, num_index: int = 256, cond_dim: int = 0
   ):
     super().__init__()
+    if depth < 1:
+      raise ValueError(f"depth must be >= 1, got {depth}")
     self.width = width
     self.cond_dim = cond_dim
     self.input = nn.Linear(d_in, width)
@@ -114,8 +135,9 @@ class LimbTransformer(nn.Module):
     valid: torch.Tensor,
     cond: torch.Tensor | None = None,
     capacity: int | None = None,
+    root_only: bool = False,
   ) -> torch.Tensor:
-    """Per-limb features.
+    """Per-limb features, or the root row's alone.
 
     Args:
       x: [B, L, d_in] float rows.
@@ -124,9 +146,10 @@ class LimbTransformer(nn.Module):
       cond: [B, L, cond_dim] float condition, given exactly when cond_dim > 0.
       capacity: run the per-row layers on the valid rows only, packed into this many slots (at least valid.sum(),
         see `RowPacking`); None runs them on all B * L rows.
+      root_only: return the root row's features only (row 0, which must be valid).
 
     Returns:
-      [B, L, W] features, 0 on padded rows.
+      [B, L, W] features, 0 on padded rows; [B, W] with `root_only`.
     """
     if (cond is None) != (self.cond_dim == 0):
       raise ValueError(f"cond must be given exactly when cond_dim > 0 (cond_dim={self.cond_dim})")
@@ -136,6 +159,8 @@ class LimbTransformer(nn.Module):
     h = self.input(rows(x)) + self.index_embedding(rows(index[..., None]).squeeze(-1))
     if cond is not None:
       h = self.reproject(torch.cat([h, rows(cond)], dim=-1))
-    for block in self.blocks:
+    for block in self.blocks[:-1] if root_only else self.blocks:
       h = block(h, padding, packing)
+    if root_only:
+      return self.blocks[-1].forward_root(h, padding, packing)
     return h.masked_fill(padding[..., None], 0.0) if packing is None else packing.unpack(h)
