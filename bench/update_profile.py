@@ -118,8 +118,10 @@ def main() -> None:
   parser.add_argument("--top", type=int, default=15, help="kernels listed")
   parser.add_argument("--matmul", nargs="+", choices=["highest", "high", "bf16"], default=["highest", "high", "bf16"])
   parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded", "packed"])
+  parser.add_argument("--seed", type=int, default=0, help="seed of the env, the networks and the actions")
   args = parser.parse_args()
-  env = CoDesignEnv(args.task, args.num_worlds, device=args.device)
+  torch.manual_seed(args.seed)
+  env = CoDesignEnv(args.task, args.num_worlds, device=args.device, seed=args.seed)
   env.reset()
   ppo = BodyGenPPO(env, PPOConfig(batch=args.batch, minibatch=args.minibatch, cuda_graphs=False))
   for _ in range(args.epochs):
