@@ -75,8 +75,8 @@ class TrainConfig:
     default=False,
   )
   matmul: Literal["highest", "high"] = _help(
-    "float32 matmul precision of the networks: highest (full fp32) or high (TF32 tensor cores on CUDA GPUs that have"
-    " them; no effect on CPU)",
+    "float32 matmul precision, set process-wide by torch.set_float32_matmul_precision: highest (full fp32) or high"
+    " (TF32 tensor cores on CUDA GPUs that have them; no effect on CPU)",
     default="highest",
   )
   seed: int = _help("random seed", default=0)
