@@ -22,12 +22,18 @@ def test_row_packing_round_trip():
   assert packing.unpack(packed).squeeze(-1).tolist() == [[1.0, 2.0, 0.0], [4.0, 0.0, 0.0]]
 
 
+def limb_batch(g: torch.Generator, b: int = 8, n: int = 9, d: int = 11):
+  """Random float64 rows [b, n, d], path indices [b, n] and validity [b, n] (1..n valid rows per robot)."""
+  valid = torch.arange(n) < torch.randint(1, n + 1, (b,), generator=g)[:, None]
+  x = torch.randn(b, n, d, generator=g, dtype=torch.float64)
+  index = torch.randint(0, 256, (b, n), generator=g)
+  return x, index, valid
+
+
 def test_packed_transformer_matches_padded_forward_and_gradients():
   g = torch.Generator().manual_seed(0)
-  b, n = 8, 9
-  valid = torch.arange(n) < torch.randint(1, n + 1, (b,), generator=g)[:, None]
-  x = torch.randn(b, n, 11, generator=g, dtype=torch.float64)
-  index = torch.randint(0, 256, (b, n), generator=g)
+  x, index, valid = limb_batch(g)
+  b, n = valid.shape
   cond = torch.randn(b, n, 4, generator=g, dtype=torch.float64)
   for cond_dim in (0, 4):
     torch.manual_seed(1)
@@ -44,10 +50,8 @@ def test_packed_transformer_matches_padded_forward_and_gradients():
 
 def test_root_only_output_matches_the_full_root_row():
   g = torch.Generator().manual_seed(2)
-  b, n = 8, 9
-  valid = torch.arange(n) < torch.randint(1, n + 1, (b,), generator=g)[:, None]
-  x = torch.randn(b, n, 11, generator=g, dtype=torch.float64)
-  index = torch.randint(0, 256, (b, n), generator=g)
+  x, index, valid = limb_batch(g)
+  b = valid.shape[0]
   torch.manual_seed(3)
   net = LimbTransformer(11).double()
   weights = torch.randn(b, 64, generator=g, dtype=torch.float64)
