@@ -31,8 +31,6 @@ from gecode_warp.config import PPOConfig  # noqa: E402
 from gecode_warp.env import CoDesignEnv  # noqa: E402
 from gecode_warp.ppo.bodygen import Batch, BodyGenPPO  # noqa: E402
 
-_STAGE_NAMES = ("topology", "attribute", "control")
-
 
 def sync(device: torch.device) -> None:
   if device.type == "cuda":
