@@ -16,6 +16,8 @@ from collections.abc import Callable
 import torch
 import warp as wp
 
+from .streams import on_torch_stream
+
 
 class DeviceLoop:
   """while condition[0] != 0: body()  — on the device of `condition` ([1] int32 torch tensor)."""
@@ -28,11 +30,5 @@ class DeviceLoop:
     self._body = body
 
   def run(self) -> None:
-    device = self.condition.device
-    if device.type == "cpu":
-      with wp.ScopedDevice("cpu"):
-        wp.capture_while(self._cond_wp, self._body)
-      return
-    stream = wp.stream_from_torch(torch.cuda.current_stream(device))
-    with wp.ScopedDevice(f"cuda:{device.index or 0}"), wp.ScopedStream(stream):
+    with on_torch_stream(self.condition.device):
       wp.capture_while(self._cond_wp, self._body)

@@ -4,8 +4,8 @@
 on the Warp device with per-world rows for every field a design changes (`DESIGN_FIELDS`) and
 every constant MuJoCo derives from them (`DERIVED_FIELDS`), and installs the per-world contact
 filter of absent slots. `write(state, worlds)` and the masked `commit(state, mask)` turn designs
-into those rows in place: the analytic geometry of `gecode_warp.geometry` gives the design fields,
-and `DesignConstants` recomputes the derived ones for the written worlds with a fixed number of
+into those rows in place: one masked launch of the analytic geometry (`kernels.body_geometry`) writes
+the design fields, and `DesignConstants` recomputes the derived ones for the written worlds with a fixed number of
 masked launches (no `set_const`, no synchronisation), and no array is ever replaced.
 """
 
@@ -19,9 +19,11 @@ import warp as wp
 
 from .design import DesignSpace, DesignState, LimbAttributes
 from .design_constants import DesignConstants
-from .geometry import BodyGeometry, body_geometry
+from .geometry import BodyGeometry, body_geometry, design_arrays
+from .kernels.body_geometry import geometry_kernels
 from .kernels.contact_filter import install_contact_filter
 from .scenes.mjcf import SceneDesign, scene_mjcf
+from .streams import on_torch_stream
 from .tasks import TaskSpec
 
 DESIGN_FIELDS = (
@@ -159,8 +161,11 @@ class SupersetModel:
     self._constants = DesignConstants(
       mjm, self.model, self.body_of_slot.tolist(), self.geom_of_slot.tolist(), num_worlds, space.device
     )
-    self._actuated_slots = torch.nonzero(self.actuator_of_slot >= 0).flatten()
-    self._actuator_ids = self.actuator_of_slot[self._actuated_slots]
+    _, self._write_kernel = geometry_kernels(self.spec.family, float(self.spec.density))
+    int32 = lambda t: wp.from_torch(t.to(torch.int32))  # noqa: E731
+    self._slot_maps = [int32(m) for m in (space.parent, self.body_of_slot, self.geom_of_slot, self.actuator_of_slot)]
+    self._field_arrays = [wp.from_torch(self._main[f]) for f in DESIGN_FIELDS] + [self._geom_active_wp]
+    self._all_worlds = torch.arange(num_worlds, dtype=torch.int32, device=space.device)
 
   def view(self, field: str) -> torch.Tensor:
     """Zero-copy torch view of a batched model field (e.g. 'body_mass' -> [N, nbody])."""
@@ -187,10 +192,8 @@ class SupersetModel:
     """Write designs given as active slots [K', S] and physical attributes into rows `worlds` [K']."""
     if check:
       self._check_attributes(active, attrs, worlds)
-    rows = self._design_rows(active, attrs, body_geometry(self.space, active, attrs))
-    for f, value in rows.items():
-      self._main[f][worlds] = value
-    self.geom_active[worlds[:, None], self.geom_of_slot] = active.to(torch.int32)
+    every = torch.ones(worlds.shape[0], dtype=torch.bool, device=self.space.device)
+    self._write_design(every, worlds.to(torch.int32), active, attrs)
     mask = torch.zeros(self.num_worlds, dtype=torch.bool, device=self.space.device)
     mask[worlds] = True
     self._constants.update(mask)
@@ -198,31 +201,28 @@ class SupersetModel:
   def commit(self, state: DesignState, worlds: torch.Tensor) -> None:
     """Write the designs of the worlds where `worlds` ([N] bool) is true, without synchronising:
     every tensor op and launch has a size fixed by N (see `DesignConstants`)."""
-    attrs = self.space.decode(state)
-    rows = self._design_rows(state.slot_active, attrs, body_geometry(self.space, state.slot_active, attrs))
-    for f, value in rows.items():
-      view = self._main[f]
-      view.copy_(torch.where(worlds.reshape((-1,) + (1,) * (view.dim() - 1)), value, view))
-    g = self.geom_of_slot
-    self.geom_active[:, g] = torch.where(worlds[:, None], state.slot_active.to(torch.int32), self.geom_active[:, g])
+    self._write_design(worlds, self._all_worlds, state.slot_active, self.space.decode(state))
     self._constants.update(worlds)
 
-  def _design_rows(self, active: torch.Tensor, attrs: LimbAttributes, geom: BodyGeometry) -> dict[str, torch.Tensor]:
-    """Values of every design field for the K' designs, in model layout (float32)."""
-    k = active.shape[0]
-    rows = {f: self._main[f][:1].expand((k,) + self._main[f].shape[1:]).clone() for f in DESIGN_FIELDS}
-    b, g = self.body_of_slot, self.geom_of_slot
-    rows["body_pos"][:, b] = geom.body_pos.float()
-    rows["body_ipos"][:, b] = geom.ipos.float()
-    rows["body_iquat"][:, b] = geom.iquat.float()
-    rows["body_mass"][:, b] = geom.mass.float()
-    rows["body_inertia"][:, b] = geom.inertia.float()
-    rows["geom_size"][:, g] = geom.geom_size.float()
-    rows["geom_pos"][:, g] = geom.geom_pos.float()
-    rows["geom_quat"][:, g] = geom.geom_quat.float()
-    gear = torch.where(active, attrs.gear, 0.0)[:, self._actuated_slots].float()
-    rows["actuator_gear"][:, self._actuator_ids, 0] = gear
-    return rows
+  def _write_design(
+    self, mask: torch.Tensor, target: torch.Tensor, active: torch.Tensor, attrs: LimbAttributes
+  ) -> None:
+    """One launch: the design fields of designs k with `mask[k]` ([K] bool) into model rows `target[k]` ([K] int32)."""
+    if not mask.shape[0]:
+      return
+    with on_torch_stream(self.space.device):
+      wp.launch(
+        self._write_kernel,
+        dim=(mask.shape[0], self.space.num_slots),
+        inputs=[
+          wp.from_torch(mask.contiguous()),
+          wp.from_torch(target.contiguous()),
+          *design_arrays(active, attrs),
+          wp.from_torch(attrs.gear.contiguous()),
+          *self._slot_maps,
+        ],
+        outputs=self._field_arrays,
+      )
 
   def _check_worlds(self, worlds: torch.Tensor) -> None:
     if not isinstance(worlds, torch.Tensor) or worlds.dim() != 1 or worlds.dtype != torch.int64:
