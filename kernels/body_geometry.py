@@ -1,7 +1,8 @@
 """Warp kernels of the analytic body geometry, mass and inertia of designs [3.2, 3.3] (float64).
 
 One slot's values come from `slot_geometry`, shared by two kernels that a factory builds once per
-family and density (`geometry_kernels(family, density)`, both baked in with `wp.static`):
+family and density (`geometry_kernels(family, density)`, both baked in with `wp.static`); only
+`geometry` also walks the ancestors for the bone end (`bone_end`):
 
 - `geometry` (launch dim (N, S)) writes every value into float64 arrays, the layout of
   `gecode_warp.geometry.BodyGeometry`;
@@ -62,6 +63,17 @@ def geometry_kernels(family: str, density: float):
   pi = math.pi
 
   @wp.func
+  def bone_end(k: int, s: int, active: wp.array2d[wp.bool], offset: wp.array2d[wp.vec3d], parent: wp.array[int]):
+    """Bone end of slot s of design k in the root frame: the sum of the active offsets of s and its ancestors."""
+    end = wp.vec3d(wp.float64(0.0))
+    j = s
+    while j >= 0:
+      if active[k, j]:
+        end += offset[k, j]
+      j = parent[j]
+    return end
+
+  @wp.func
   def slot_geometry(
     k: int,
     s: int,
@@ -71,14 +83,8 @@ def geometry_kernels(family: str, density: float):
     ext_start: wp.array2d[wp.float64],
     parent: wp.array[int],
   ):
-    """(body_pos, bone_end, start, end, geom_pos, geom_quat, geom_size, mass, inertia) of slot s of design k."""
+    """(body_pos, start, end, geom_pos, geom_quat, geom_size, mass, inertia) of slot s of design k."""
     zero = wp.float64(0.0)
-    bone_end = wp.vec3d(zero)
-    j = s
-    while j >= 0:
-      if active[k, j]:
-        bone_end += offset[k, j]
-      j = parent[j]
     body_pos = wp.vec3d(zero, zero, wp.float64(wp.static(root_z)))
     p = parent[s]
     if p >= 0:
@@ -86,24 +92,22 @@ def geometry_kernels(family: str, density: float):
       if active[k, p]:
         body_pos = offset[k, p]
     identity = wp.vec4d(wp.float64(1.0), zero, zero, zero)
-    absent = wp.float64(wp.static(absent_size))
+    z3 = wp.vec3d(zero)
     if not active[k, s]:
-      z3 = wp.vec3d(zero)
-      return body_pos, bone_end, z3, z3, z3, identity, wp.vec3d(absent, absent, zero), zero, z3
+      absent = wp.float64(wp.static(absent_size))
+      return body_pos, z3, z3, z3, identity, wp.vec3d(absent, absent, zero), zero, z3
     r = radius[k, s]
     rho = wp.float64(wp.static(density))
+    m_sph = rho * wp.float64(wp.static(4.0 / 3.0 * pi)) * r * r * r
     if wp.static(sphere_root) and s == 0:
-      mass = rho * wp.float64(wp.static(4.0 / 3.0 * pi)) * r * r * r
-      i = wp.float64(0.4) * mass * r * r
-      z3 = wp.vec3d(zero)
-      return body_pos, bone_end, z3, z3, z3, identity, wp.vec3d(r, zero, zero), mass, wp.vec3d(i, i, i)
+      i = wp.float64(0.4) * m_sph * r * r
+      return body_pos, z3, z3, z3, identity, wp.vec3d(r, zero, zero), m_sph, wp.vec3d(i, i, i)
     end = offset[k, s]
     length = wp.length(end)
     start = -ext_start[k, s] * (end / wp.max(length, TINY))
     half = wp.float64(0.5) * (length + ext_start[k, s])
     h = wp.float64(2.0) * half
     m_cyl = rho * wp.float64(wp.static(pi)) * r * r * h
-    m_sph = rho * wp.float64(wp.static(4.0 / 3.0 * pi)) * r * r * r
     across = m_cyl * (wp.float64(3.0) * r * r + h * h) / wp.float64(12.0) + m_sph * (
       wp.float64(0.4) * r * r + wp.float64(0.25) * h * h + wp.float64(0.375) * h * r
     )
@@ -111,7 +115,6 @@ def geometry_kernels(family: str, density: float):
     geom_pos = wp.float64(0.5) * (start + end)
     return (
       body_pos,
-      bone_end,
       start,
       end,
       geom_pos,
@@ -139,11 +142,11 @@ def geometry_kernels(family: str, density: float):
     inertia_out: wp.array2d[wp.vec3d],
   ):
     k, s = wp.tid()
-    body_pos, bone_end, start, end, geom_pos, geom_quat, geom_size, mass, inertia = slot_geometry(
+    body_pos, start, end, geom_pos, geom_quat, geom_size, mass, inertia = slot_geometry(
       k, s, active, offset, radius, ext_start, parent
     )
     body_pos_out[k, s] = body_pos
-    bone_end_out[k, s] = bone_end
+    bone_end_out[k, s] = bone_end(k, s, active, offset, parent)
     for c in range(3):
       fromto_out[k, s, c] = start[c]
       fromto_out[k, s, 3 + c] = end[c]
@@ -181,7 +184,7 @@ def geometry_kernels(family: str, density: float):
     k, s = wp.tid()
     if not mask[k]:
       return
-    body_pos, bone_end, start, end, geom_pos, geom_quat, geom_size, mass, inertia = slot_geometry(
+    body_pos, _start, _end, geom_pos, geom_quat, geom_size, mass, inertia = slot_geometry(
       k, s, active, offset, radius, ext_start, parent
     )
     w, b, g = target[k], body_of_slot[s], geom_of_slot[s]
