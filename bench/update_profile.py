@@ -7,7 +7,9 @@ step under bfloat16 autocast, which training does not offer) and each row layout
 rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`), and prints:
 
 1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10
-   passes, the mean valid rows per state and the `build_batch` time;
+   passes, the tensor traffic of one control-stage step (bytes of every non-view operator's inputs and outputs, a
+   deterministic, machine-independent proxy for a memory-bound step), the mean valid rows per state and the
+   `build_batch` time;
 2. the top kernels (device time) of `--profile-steps` control-stage steps at the first and at the last precision
    and layout.
 
@@ -24,6 +26,8 @@ import time
 import torch
 import warp as wp
 from torch.profiler import ProfilerActivity, profile
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -74,6 +78,30 @@ def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int, 
     ppo._minibatch_step(mb, parts)
   sync(mb.stage.device)
   return (time.perf_counter() - t0) / steps * 1e3
+
+
+class TensorTraffic(TorchDispatchMode):
+  """Sums the bytes of the tensors every operator reads and writes, view operators (which move nothing) left out."""
+
+  def __init__(self):
+    super().__init__()
+    self.bytes = 0
+
+  def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+    out = func(*args, **(kwargs or {}))
+    if not func.is_view:
+      tensors = [t for t in tree_flatten((args, kwargs, out))[0] if isinstance(t, torch.Tensor)]
+      self.bytes += sum(t.numel() * t.element_size() for t in tensors)
+    return out
+
+
+def step_traffic(ppo: BodyGenPPO, mb: Batch, stage: int, layout: str) -> float:
+  """MB of tensor traffic of one eager minibatch step on `mb` (all states in `stage`) with `layout` rows."""
+  use_layout(ppo, mb, layout)
+  traffic = TensorTraffic()
+  with traffic:
+    ppo._minibatch_step(mb, [(stage, 0, mb.stage.shape[0])])
+  return traffic.bytes / 1e6
 
 
 def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str) -> str:
@@ -136,8 +164,8 @@ def main() -> None:
   mean_rows = batch.valid_rows[batch.valid].sum(1).float().mean().item()
   print(
     "| task | worlds | device | matmul | rows | minibatch | ms/step topology | ms/step attribute | ms/step control |"
-    " update s/epoch at control rate | valid rows per state | build_batch s |"
-    "\n|---|---|---|---|---|---|---|---|---|---|---|---|"
+    " update s/epoch at control rate | MB moved per control step | valid rows per state | build_batch s |"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
   for matmul in args.matmul:
     for layout in args.rows:
@@ -146,10 +174,11 @@ def main() -> None:
           st: time_steps(ppo, mb, st, args.steps, args.warmup, layout) if mb is not None else math.nan
           for st, mb in minibatches.items()
         }
+        moved = "-" if minibatches[2] is None else f"{step_traffic(ppo, minibatches[2], 2, layout):,.0f}"
       cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
       print(
         f"| {args.task} | {args.num_worlds} | {name} | {matmul} | {layout} | {args.minibatch} | {cells} |"
-        f" {ms[2] * steps_per_update / 1e3:.2f} | {mean_rows:.1f} of {env.num_limbs} | {build_s:.3f} |",
+        f" {ms[2] * steps_per_update / 1e3:.2f} | {moved} | {mean_rows:.1f} of {env.num_limbs} | {build_s:.3f} |",
         flush=True,
       )
   if minibatches[2] is None:

@@ -15,10 +15,11 @@ from gecode_warp.ppo.bodygen import BodyGenPPO
 def test_row_packing_round_trip():
   valid = torch.tensor([[True, True, False], [True, False, False]])
   packing = RowPacking(valid, 5)
-  assert packing.index.tolist() == [0, 1, 3, 6, 6]  # then the zero row (index B * L = 6) in the unused slots
+  assert packing.read.tolist() == [0, 1, 3, 0, 0]  # unused slots read row 0
+  assert packing.slot.tolist() == [0, 1, 5, 2, 5, 5]  # padded rows unpack from slot `capacity`, a zero row
   x = torch.arange(6.0).view(2, 3, 1) + 1
   packed = packing.pack(x)
-  assert packed.squeeze(-1).tolist() == [1.0, 2.0, 4.0, 0.0, 0.0]
+  assert packed.squeeze(-1).tolist() == [1.0, 2.0, 4.0, 1.0, 1.0]  # unused slots: copies of row 0
   assert packing.unpack(packed).squeeze(-1).tolist() == [[1.0, 2.0, 0.0], [4.0, 0.0, 0.0]]
 
 

@@ -34,7 +34,6 @@ class _Block(nn.Module):
     self.qkv = nn.Linear(width, 3 * width)
     self.mlp_norm = nn.LayerNorm(width)
     self.mlp = nn.Sequential(nn.Linear(width, mlp), nn.SiLU(), nn.Linear(mlp, width))
-    self.scale = width**-0.5
 
   def forward(self, x: torch.Tensor, key_padding: torch.Tensor, packing: RowPacking | None = None) -> torch.Tensor:
     """x: [B, L, W], or [capacity, W] packed rows with `packing`; key_padding: [B, L] bool, True on padded rows.
@@ -58,19 +57,21 @@ class _Block(nn.Module):
   def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, key_padding: torch.Tensor) -> torch.Tensor:
     """Single-head attention of queries q [B, Q, W] over keys and values [B, L, W]; returns [B, Q, W].
 
-    Padded keys get the dtype's lowest finite score rather than -inf, so their weight is exactly 0 next to any valid
-    key and a row with no valid key at all gets finite (uniform) weights instead of NaN.
+    One fused `scaled_dot_product_attention` call (forward and backward). Padded keys get the dtype's lowest finite
+    score as an additive bias rather than -inf, so their weight is exactly 0 next to any valid key and a row with no
+    valid key at all gets finite (uniform) weights instead of NaN.
     """
-    scores = (q @ k.transpose(-1, -2)) * self.scale  # [B, Q, L]
-    scores = scores.masked_fill(key_padding[:, None, :], torch.finfo(scores.dtype).min)
-    return scores.softmax(dim=-1) @ v
+    bias = torch.zeros_like(key_padding, dtype=q.dtype).masked_fill(key_padding, torch.finfo(q.dtype).min)
+    out = nn.functional.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None], bias[:, None, None, :])
+    return out[:, 0]
 
 
 class RowPacking:
-  """The valid rows of a [B, L] batch in row-major order, packed into `capacity` slots (unused slots: a zero row).
+  """The valid rows of a [B, L] batch in row-major order, packed into `capacity` slots.
 
   `capacity` must be at least valid.sum() (the caller knows it without a host sync); surplus valid rows would be
-  dropped. `root` [B] int64 is the slot of each robot's row 0 (which must be valid).
+  dropped. Unused slots hold a copy of row 0 (the first robot's root) and are never unpacked, so what they compute
+  reaches no output and no gradient. `root` [B] int64 is the slot of each robot's row 0 (which must be valid).
 
   Args:
     valid: [B, L] bool.
@@ -80,21 +81,21 @@ class RowPacking:
   def __init__(self, valid: torch.Tensor, capacity: int):
     self.shape = valid.shape
     flat = valid.flatten()
-    n = flat.numel()
-    slot = torch.where(flat, torch.cumsum(flat, 0) - 1, capacity).clamp_max(capacity)
-    source = torch.full((capacity + 1,), n, dtype=torch.int64, device=valid.device)  # n: the zero row
-    self.index = source.scatter(0, slot, torch.arange(n, device=valid.device))[:capacity]  # [capacity]
-    self.root = slot.view(valid.shape)[:, 0]
+    rows = torch.arange(flat.numel(), device=valid.device)
+    # [B * L] slot of each row; padded (and surplus) rows read slot `capacity`, the zero row `unpack` appends
+    self.slot = torch.where(flat, torch.cumsum(flat, 0) - 1, capacity).clamp_max(capacity)
+    read = torch.zeros(capacity + 1, dtype=torch.int64, device=valid.device)
+    self.read = read.scatter(0, self.slot, rows)[:capacity]  # [capacity] source row of each slot (unused: row 0)
+    self.root = self.slot.view(valid.shape)[:, 0]
 
   def pack(self, x: torch.Tensor) -> torch.Tensor:
     """[B, L, C] -> [capacity, C]."""
-    rows = torch.cat([x.reshape(-1, x.shape[-1]), x.new_zeros(1, x.shape[-1])])
-    return rows.index_select(0, self.index)
+    return x.reshape(-1, x.shape[-1]).index_select(0, self.read)
 
   def unpack(self, packed: torch.Tensor) -> torch.Tensor:
     """[capacity, C] -> [B, L, C], zeros on the rows not packed."""
-    rows = packed.new_zeros(self.shape.numel() + 1, packed.shape[-1]).index_copy(0, self.index, packed)
-    return rows[:-1].view(*self.shape, packed.shape[-1])
+    rows = torch.cat([packed, packed.new_zeros(1, packed.shape[-1])]).index_select(0, self.slot)
+    return rows.view(*self.shape, packed.shape[-1])
 
 
 def _same(x: torch.Tensor) -> torch.Tensor:
