@@ -2,8 +2,8 @@
 
 For each task, profiles `--steps` eager `CoDesignEnv.step` calls of `--num-worlds` worlds (random actions as in
 `env_throughput.py`, after `--warmup` steps that de-synchronise the worlds' stages), then `--steps` raw physics steps
-(frame_skip `mujoco_warp.step` calls) of the same model and data, with the torch profiler (CUPTI sees the Warp and
-mujoco_warp kernels too). It prints the device ms per step of both and, per kernel name, the env step's device time
+(frame_skip `mujoco_warp.step` calls) of the same model and data under the env's own controls (replayed as in
+`env_throughput.py`), with the torch profiler (CUPTI sees the Warp and mujoco_warp kernels too). It prints the device ms per step of both and, per kernel name, the env step's device time
 minus the physics' (the kernels of observations, rewards, design commits and resets, and the physics kernels the env
 runs more of), largest first. Kernels run eagerly, so launch gaps are not counted: `env_throughput.py` times the
 graphed step.
@@ -22,8 +22,7 @@ from torch.profiler import ProfilerActivity, profile
 
 wp.config.log_level = wp.LOG_WARNING
 
-import mujoco_warp as mjw  # noqa: E402
-from env_throughput import NUM_ACTION_SETS, random_actions, sync  # noqa: E402
+from env_throughput import NUM_ACTION_SETS, env_controls, random_actions, raw_physics, sync  # noqa: E402
 
 from gecode_warp.env import CoDesignEnv  # noqa: E402
 
@@ -53,14 +52,7 @@ def profile_task(task: str, args: argparse.Namespace, cuda: bool) -> None:
     env.step(actions[i % NUM_ACTION_SETS])
   sync(cuda)
   step = device_us(lambda i: env.step(actions[i % NUM_ACTION_SETS]), args.steps, cuda)
-  m, d = env.sim.model, env.sim.data
-
-  def physics(_):
-    with wp.ScopedDevice(env.sim.wp_device):
-      for _ in range(env.spec.frame_skip):
-        mjw.step(m, d)
-
-  raw = device_us(physics, args.steps, cuda)
+  raw = device_us(raw_physics(env, env_controls(env, actions, cuda), False), args.steps, cuda)
   extra = Counter({k: step[k] - raw.get(k, 0.0) for k in step})
   env_ms, raw_ms = sum(step.values()) / 1e3, sum(raw.values()) / 1e3
   name = torch.cuda.get_device_name(device) if cuda else "cpu"

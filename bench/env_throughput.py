@@ -8,7 +8,11 @@ For each task and world count N, on one device, it measures:
      worlds in the control stage during the timed window. `--step-graph` replays the whole env step from
      one CUDA graph (the "graph" column says step), else only its physics substeps (physics).
   2. raw physics ms: frame_skip `mujoco_warp.step` calls of the same env's model/data (a CUDA graph on
-     CUDA), and env/raw = env step ms / raw physics ms.
+     CUDA), and env/raw = env step ms / raw physics ms. Each raw step first copies into `Data.ctrl` the
+     controls the env wrote for one of the action sets (recorded in untimed env steps; the copy is timed),
+     so the physics runs under the same changing controls as in the env: under a constant control the
+     warm-started solver converges in fewer iterations (on the CPU device, 64 Crawler worlds: 1.72 mean
+     solver iterations per substep against 1.99 in the env, and 1.96 with the replayed controls).
   3. CPU MuJoCo steps/s: native MJCFs of the env's first `--cpu-designs` worlds (`export_mjcf`), stepped
      with `mujoco.mj_step` (frame_skip per env step, random controls in [-1, 1], reset every
      max_control_steps) in a 'spawn' Pool of os.cpu_count() processes for `--cpu-seconds`; the aggregate
@@ -59,6 +63,39 @@ def random_actions(env: CoDesignEnv, gen: torch.Generator) -> EnvActions:
     attributes=ATTRIBUTE_SCALE * (2.0 * torch.rand(n, L, 5, generator=gen, device=dev) - 1.0),
     control=2.0 * torch.rand(n, L, generator=gen, device=dev) - 1.0,
   )
+
+
+def env_controls(env: CoDesignEnv, actions: list[EnvActions], cuda: bool) -> list[wp.array]:
+  """The motor controls ([N, nu] `Data.ctrl`) the env writes under each action set, one untimed env step each."""
+  controls = []
+  for a in actions:
+    env.step(a)
+    sync(cuda)
+    controls.append(wp.clone(env.sim.data.ctrl))
+  return controls
+
+
+def raw_physics(env: CoDesignEnv, controls: list[wp.array], cuda: bool):
+  """`run(i)`: controls[i % len] into `Data.ctrl`, then frame_skip `mujoco_warp.step` calls (one CUDA graph on CUDA),
+  all on Warp's stream of the env's device."""
+  m, d, frame_skip = env.sim.model, env.sim.data, env.spec.frame_skip
+  graph = None
+  if cuda:
+    with wp.ScopedDevice(env.sim.wp_device), wp.ScopedCapture() as capture:
+      for _ in range(frame_skip):
+        mjw.step(m, d)
+    graph = capture.graph
+
+  def run(i: int) -> None:
+    with wp.ScopedDevice(env.sim.wp_device):
+      wp.copy(d.ctrl, controls[i % len(controls)])
+      if graph is not None:
+        wp.capture_launch(graph)
+        return
+      for _ in range(frame_skip):
+        mjw.step(m, d)
+
+  return run
 
 
 def _init_worker(barrier) -> None:
@@ -123,23 +160,15 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
   env_ms = (time.perf_counter() - t0) * 1e3 / args.steps
   control_fraction = in_control.sum().item() / (num_worlds * args.steps)
   log(f"env step {env_ms:.3f} ms, control fraction {control_fraction:.3f}")
-  m, d, frame_skip = env.sim.model, env.sim.data, env.spec.frame_skip
-  with wp.ScopedDevice(env.sim.wp_device):
-    if cuda:
-      with wp.ScopedCapture() as capture:
-        for _ in range(frame_skip):
-          mjw.step(m, d)
-      physics = lambda: wp.capture_launch(capture.graph)  # noqa: E731
-      physics()
-    else:
-      physics = lambda: [mjw.step(m, d) for _ in range(frame_skip)]  # noqa: E731
-    sync(cuda)
-    t0 = time.perf_counter()
-    for _ in range(args.steps):
-      physics()
-    sync(cuda)
+  physics = raw_physics(env, env_controls(env, actions, cuda), cuda)
+  physics(0)
+  sync(cuda)
+  t0 = time.perf_counter()
+  for i in range(args.steps):
+    physics(i)
+  sync(cuda)
   raw_ms = (time.perf_counter() - t0) * 1e3 / args.steps
-  log(f"raw physics ({frame_skip} substeps) {raw_ms:.3f} ms, env/raw {env_ms / raw_ms:.3f}")
+  log(f"raw physics ({env.spec.frame_skip} substeps) {raw_ms:.3f} ms, env/raw {env_ms / raw_ms:.3f}")
   cpu_rate, procs = cpu_baseline(env, args.cpu_designs, args.cpu_seconds, args.seed)
   world_rate = num_worlds / (env_ms * 1e-3)
   log(f"CPU MuJoCo {cpu_rate:,.0f} steps/s on {procs} processes ({time.perf_counter() - t_start:.1f} s in all)")
@@ -157,7 +186,7 @@ def bench_config(task: str, num_worlds: int, device: torch.device, args: argpars
     cpu_processes=procs,
     cpu_designs=min(args.cpu_designs, num_worlds),
     gpu_over_cpu=world_rate / cpu_rate,
-    frame_skip=frame_skip,
+    frame_skip=env.spec.frame_skip,
     warmup_steps=args.warmup,
     timed_steps=args.steps,
     qpos_finite=bool(torch.isfinite(env.qpos).all()),
