@@ -3,9 +3,9 @@
 #   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
 #   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (<10 min)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
-#   bash bench/gpu_evidence.sh update    train throughput with each matmul precision and row layout, the env step's
-#                                        device time by kernel against the raw physics, then where the PPO update's
-#                                        time goes (minibatch steps by stage and matmul precision)
+#   bash bench/gpu_evidence.sh update    train throughput with each matmul precision (and bf16 autocast) and row
+#                                        layout, the env step's device time by kernel against the raw physics, then
+#                                        where the PPO update's time goes (minibatch steps by stage and precision)
 #   bash bench/gpu_evidence.sh core      tests, then update (one 10-min call on a fresh machine, if the tests take <4 min)
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
@@ -31,8 +31,8 @@ env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
 }
 sync_crawler() { run sync_graph 90 python3 bench/sync_check.py --tasks crawler --num-worlds 4096 --warmup 20 --steps 200 --step-graph; }
 update() {  # the end-to-end variants first: a call cut short still brings back what decides the defaults
-  run train_variants 150 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
-    --step-graph --update-modes graphs --matmul highest high --rows padded packed
+  run train_variants 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
+    --step-graph --update-modes graphs --matmul highest high bf16 --rows padded packed
   run env_profile 90 python3 bench/env_profile.py --tasks crawler walker-hard --num-worlds 4096
   run update 150 python3 bench/update_profile.py --task crawler --num-worlds 4096
 }

@@ -5,7 +5,8 @@ Runs `--epochs` epochs of `BodyGenPPO` (BodyGen's PPO settings: batch 50 000, mi
 device synchronisation around each, and extrapolates the wall-clock of a 50 M-interaction run
 (target on one H100: at most 20 minutes). On CUDA it measures the update both with CUDA-graphed
 minibatch steps and fully eager (the baseline), each with fresh networks on the same env, for every
-float32 matmul precision in `--matmul` and row layout in `--rows` (`--ppo.pack-rows`).
+float32 matmul precision in `--matmul` (bf16: TF32 matmuls under bfloat16 autocast, `--ppo.bf16-autocast`) and row
+layout in `--rows` (`--ppo.pack-rows`).
 
     python bench/train_throughput.py --task crawler --num-worlds 4096
 """
@@ -46,7 +47,13 @@ def main() -> None:
   parser.add_argument(
     "--update-modes", nargs="+", choices=["graphs", "eager"], default=None, help="default: both on CUDA, eager on CPU"
   )
-  parser.add_argument("--matmul", nargs="+", choices=["highest", "high"], default=["highest"])
+  parser.add_argument(
+    "--matmul",
+    nargs="+",
+    choices=["highest", "high", "bf16"],
+    default=["highest"],
+    help="float32 matmul precision, or bf16: TF32 matmuls and the networks under bfloat16 autocast (--ppo.bf16-autocast)",
+  )
   parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded"])
   args = parser.parse_args()
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
@@ -59,13 +66,14 @@ def main() -> None:
     " steps/s (rollout) | steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
   for mode, precision, rows in itertools.product(modes, args.matmul, args.rows):
-    torch.set_float32_matmul_precision(precision)
+    torch.set_float32_matmul_precision("high" if precision == "bf16" else precision)
     cfg = PPOConfig(
       batch=args.batch,
       minibatch=args.minibatch,
       passes=args.passes,
       cuda_graphs=mode == "graphs",
       pack_rows=rows == "packed",
+      bf16_autocast=precision == "bf16",
     )
     row = f"| {args.task} | {args.num_worlds} | {name} | {env_graph} | {mode} | {precision} | {rows} "
     measure(args, env, BodyGenPPO(env, cfg), row)

@@ -3,7 +3,7 @@
 Collects `--epochs` epochs of `BodyGenPPO` on the env (BodyGen's settings), builds the batch, then times
 `--steps` eager minibatch steps (critic and actor: forward, backward, gradient clip, Adam) of `--minibatch` states
 of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores, "bf16": the
-step under bfloat16 autocast, which training does not offer) and each row layout in `--rows` ("padded": all B x L
+step under bfloat16 autocast, as `--ppo.bf16-autocast` trains) and each row layout in `--rows` ("padded": all B x L
 rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`), and prints:
 
 1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10

@@ -33,6 +33,11 @@ class PPOConfig:
     "run the update's per-row transformer layers on valid limb rows only (same numbers; opt-in until timed on a GPU)",
     default=False,
   )
+  bf16_autocast: bool = _help(
+    "run the policy and critic networks under bfloat16 autocast (rollout, batch values and update; log-probabilities,"
+    " losses, parameters and optimiser states stay float32; opt-in until timed on a GPU)",
+    default=False,
+  )
 
 
 @dataclass(kw_only=True)

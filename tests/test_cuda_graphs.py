@@ -65,11 +65,15 @@ def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
 
 
 @cuda_only
-@pytest.mark.parametrize(("algo", "pack_rows"), [("bodygen", False), ("gecode", False), ("bodygen", True)])
-def test_graphed_update_matches_eager(algo, pack_rows):
+@pytest.mark.parametrize(
+  ("algo", "pack_rows", "bf16"),
+  [("bodygen", False, False), ("gecode", False, False), ("bodygen", True, False), ("bodygen", True, True)],
+)
+def test_graphed_update_matches_eager(algo, pack_rows, bf16):
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
-  cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows)
+  cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows, bf16_autocast=bf16)
+  tol = {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}  # bf16 rounds atomics' last bits
   torch.manual_seed(0)
   graphed = _learner(algo, env, cfg)
   eager = _learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False))
@@ -84,10 +88,10 @@ def test_graphed_update_matches_eager(algo, pack_rows):
       torch.manual_seed(epoch)
       results.append(ppo.update(batch))
     for key, value in results[0].items():
-      torch.testing.assert_close(value, results[1][key], rtol=1e-4, atol=1e-5, msg=key)
+      torch.testing.assert_close(value, results[1][key], msg=key, **tol)
     for a, b in zip(graphed.policy.parameters(), eager.policy.parameters(), strict=True):
-      torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+      torch.testing.assert_close(a, b, **tol)
     for a, b in zip(graphed.critic.parameters(), eager.critic.parameters(), strict=True):
-      torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+      torch.testing.assert_close(a, b, **tol)
   control = 2
   assert control in graphed.graphs.graphs and graphed.graphs.warmed[control] == WARMUP

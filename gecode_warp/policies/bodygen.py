@@ -47,6 +47,11 @@ def _valid_sum(per_limb: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
   return _keep(per_limb, valid).sum(dim=-1)
 
 
+def _full(x: torch.Tensor) -> torch.Tensor:
+  """x in float32 if autocast left it in a 16-bit float type, else unchanged (float32 and float64 networks)."""
+  return x.float() if x.dtype in (torch.bfloat16, torch.float16) else x
+
+
 def _stage_action(actions: EnvActions, stage: int) -> torch.Tensor:
   """The part of `actions` that `stage` uses: topology [B, L], attributes [B, L, 5] or control [B, L]."""
   return (actions.topology, actions.attributes, actions.control)[stage]
@@ -135,17 +140,18 @@ class BodyGenPolicy(nn.Module):
 
     Topology: Categorical over 3 classes; attributes: Independent Normal over 5 dims; control: scalar Normal.
     `gene` [B, g] is each state's Morphogene (needed when the stage's stack is gene-conditioned); `capacity` packs
-    the stack's per-row layers onto the valid rows (`LimbTransformer`).
+    the stack's per-row layers onto the valid rows (`LimbTransformer`). The distribution's parameters are float32
+    (or the networks' float64) even under bfloat16 autocast.
     """
     cond = _condition(self, stage, gene, index)
     if stage == STAGE_TOPOLOGY:
       logits = self.topology_head(self.topology(self.design_rows(obs_rows), index, valid, cond, capacity))
-      return Categorical(logits=logits, validate_args=False)
+      return Categorical(logits=_full(logits), validate_args=False)
     if stage == STAGE_ATTRIBUTE:
-      mean = self.attribute_head(self.attribute(self.design_rows(obs_rows), index, valid, cond, capacity))
+      mean = _full(self.attribute_head(self.attribute(self.design_rows(obs_rows), index, valid, cond, capacity)))
       return Independent(Normal(mean, self.attribute_log_std.exp(), validate_args=False), 1, validate_args=False)
     if stage == STAGE_CONTROL:
-      mean = self.control_head(self.control(obs_rows, index, valid, cond, capacity)).squeeze(-1)
+      mean = _full(self.control_head(self.control(obs_rows, index, valid, cond, capacity)).squeeze(-1))
       return Normal(mean, self.control_log_std.exp(), validate_args=False)
     raise ValueError(f"stage {stage} not in {STAGES}")
 
@@ -284,10 +290,10 @@ class BodyGenCritic(nn.Module):
     capacity: int | None = None,
   ) -> torch.Tensor:
     """[B] value of every state under `stage`'s network (`gene` [B, g] when it is gene-conditioned; `capacity`
-    packs the stack's per-row layers onto the valid rows, see `LimbTransformer`)."""
+    packs the stack's per-row layers onto the valid rows, see `LimbTransformer`); float32 even under autocast."""
     cond = _condition(self, stage, gene, index)
     root = self.stacks[stage](obs_rows, index, valid, cond, capacity, root_only=True)
-    return self.heads[stage](root).squeeze(-1)
+    return _full(self.heads[stage](root).squeeze(-1))
 
   def forward(
     self,

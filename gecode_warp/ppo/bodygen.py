@@ -14,6 +14,7 @@ any minibatch holds, the capacity into which the minibatch steps pack their per-
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -152,10 +153,17 @@ class BodyGenPPO:
     """Hook after each update; device scalars to log (GeCode: the Morphogene update)."""
     return {}
 
+  def networks(self):
+    """Context of every policy and critic evaluation: bfloat16 autocast with `cfg.bf16_autocast`, else nothing.
+    The weight-cast cache stays off, as CUDA-graph capture of the minibatch steps requires."""
+    if not self.cfg.bf16_autocast:
+      return contextlib.nullcontext()
+    return torch.autocast(self.env.device.type, dtype=torch.bfloat16, cache_enabled=False)
+
   def act(self, obs, deterministic: bool = False, gene: torch.Tensor | None = None) -> tuple[EnvActions, torch.Tensor]:
     """Actions and [N] log-probabilities for the env's current observation (no host sync)."""
     gene = self.current_gene() if gene is None else gene
-    with torch.no_grad():
+    with torch.no_grad(), self.networks():
       rows = self.obs_norm(obs.limb_obs)
       return self.policy.sample_all_stages(
         rows, obs.limb_index, obs.limb_valid, obs.stage, deterministic, gene=self._g(gene)
@@ -215,7 +223,7 @@ class BodyGenPPO:
   def _values(self, rows, index, valid, stage: torch.Tensor | int, gene) -> torch.Tensor:
     """Critic values in return units ([M]), each state scaled by its stage's tracker. `stage` is [M] int64 (every
     stage network runs on every state, no host sync) or one stage for all M states (only its network runs)."""
-    with torch.no_grad():
+    with torch.no_grad(), self.networks():
       rows, gene = self.obs_norm(rows), self._g(gene)
       if isinstance(stage, int):
         scale = self.control_scale if stage == STAGE_CONTROL else self.design_scale
@@ -333,12 +341,13 @@ class BodyGenPPO:
     value_loss = self._critic_step(mb, rows, parts)
     actions = (mb.topology, mb.attributes, mb.control)
     log_probs, entropies = [], []
-    for st, a, b in parts:
-      lp, ent = self.policy.stage_log_prob(
-        st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b]), self._capacity
-      )
-      log_probs.append(lp)
-      entropies.append(ent)
+    with self.networks():
+      for st, a, b in parts:
+        lp, ent = self.policy.stage_log_prob(
+          st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b]), self._capacity
+        )
+        log_probs.append(lp)
+        entropies.append(ent)
     ratio = (torch.cat(log_probs) - mb.log_prob).exp()
     clipped = ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip)
     loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
@@ -347,12 +356,15 @@ class BodyGenPPO:
     self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
 
   def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts) -> torch.Tensor:
-    pred = torch.cat(
-      [
-        self.critic.stage_value(st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]), self._capacity)
-        for st, a, b in parts
-      ]
-    )
+    with self.networks():
+      pred = torch.cat(
+        [
+          self.critic.stage_value(
+            st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]), self._capacity
+          )
+          for st, a, b in parts
+        ]
+      )
     loss = (pred - mb.target).pow(2).mean()
     _step(self.value_opt, loss, self.cfg.grad_clip)
     return loss

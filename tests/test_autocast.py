@@ -1,0 +1,65 @@
+"""`PPOConfig.bf16_autocast`: the networks run in bfloat16, what PPO computes from them stays float32 and near the
+float32 run's numbers (bfloat16 keeps 8 significant bits)."""
+
+import dataclasses
+
+import torch
+
+from gecode_warp.config import PPOConfig
+from gecode_warp.env import CoDesignEnv
+from gecode_warp.ppo.bodygen import BodyGenPPO
+
+
+def _learners():
+  env = CoDesignEnv("crawler", 8, seed=0)
+  env.reset()
+  cfg = PPOConfig(batch=160, minibatch=32, passes=2)
+  torch.manual_seed(0)
+  full = BodyGenPPO(env, cfg)
+  half = BodyGenPPO(env, dataclasses.replace(cfg, bf16_autocast=True))
+  for name in ("policy", "critic"):
+    getattr(half, name).load_state_dict(getattr(full, name).state_dict())
+  return env, full, half
+
+
+def test_autocast_outputs_are_float32_and_near_float32():
+  env, full, half = _learners()
+  obs = env.obs
+  rows = full.obs_norm(obs.limb_obs)
+  for stage in range(3):
+    with half.networks():
+      dist = half.policy.distribution(stage, rows, obs.limb_index, obs.limb_valid)
+      value = half.critic.stage_value(stage, rows, obs.limb_index, obs.limb_valid)
+    reference = full.policy.distribution(stage, rows, obs.limb_index, obs.limb_valid)
+    params = dist.logits if stage == 0 else dist.mean
+    assert params.dtype == torch.float32 and value.dtype == torch.float32
+    expected = reference.logits if stage == 0 else reference.mean
+    assert 0 < (params - expected).abs().max() < 0.02  # the stacks did run in bfloat16, to bfloat16 precision
+    torch.testing.assert_close(
+      value, full.critic.stage_value(stage, rows, obs.limb_index, obs.limb_valid), atol=0.02, rtol=0
+    )
+  actions, log_prob = half.act(obs)
+  assert log_prob.dtype == torch.float32 and actions.attributes.dtype == torch.float32
+
+
+def test_autocast_update_tracks_the_float32_update():
+  _, full, half = _learners()
+  start = [p.detach().clone() for p in full.policy.parameters()]
+  full.collect()
+  batch = full.build_batch()
+  for name in ("obs_norm", "design_scale", "control_scale"):
+    getattr(half, name).load_state_dict(getattr(full, name).state_dict())
+  results = []
+  for ppo in (full, half):
+    torch.manual_seed(0)
+    results.append(ppo.update(batch))
+  for key, value in results[0].items():
+    assert torch.isfinite(results[1][key]), key
+    torch.testing.assert_close(results[1][key], value, rtol=0.05, atol=0.01, msg=key)
+  assert all(p.dtype == torch.float32 for p in half.policy.parameters())
+  steps = [
+    torch.cat([(p.detach() - p0).flatten() for p, p0 in zip(ppo.policy.parameters(), start, strict=True)])
+    for ppo in (full, half)
+  ]
+  cosine = torch.nn.functional.cosine_similarity(steps[0], steps[1], dim=0)
+  assert cosine > 0.9  # the policy moved the same way
