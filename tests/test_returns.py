@@ -85,3 +85,33 @@ def test_single_stage_values_match_the_per_state_critic():
     one = ppo._values(rows, index, valid, stage, gene)
     torch.testing.assert_close(one, ppo._values(rows, index, valid, per_state, gene), rtol=1e-6, atol=1e-6)
     assert one.shape == (rows.shape[0],) and one.abs().sum() > 0
+
+
+def test_control_gae_never_reads_design_state_values():
+  """On a real rollout (episodes ending and new design episodes starting), the control rows' advantages and targets
+  do not change when every design state's value is replaced by garbage: the control critic alone can value the
+  rollout (`build_batch`)."""
+  from gecode_warp.config import PPOConfig
+  from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
+  from gecode_warp.ppo.bodygen import BodyGenPPO
+
+  env = CoDesignEnv("cheetah", 6, seed=0)
+  ppo = BodyGenPPO(env, PPOConfig(batch=6 * 40, minibatch=32, passes=1))
+  env.reset()
+  ppo.collect()
+  s = ppo.store
+  H = ppo.horizon
+  control = s["stage"] == STAGE_CONTROL  # [H + 1, N]
+  assert (control[:-1] & ~control[1:]).any() and (~control).any()  # control -> design transitions happen
+  assert not (control[:-1] & ~control[1:] & ~s["done"]).any()  # and only where the episode ended
+  g = torch.Generator().manual_seed(0)
+  values = torch.randn(H + 1, *control.shape[1:], generator=g)
+  at_final = torch.randn(H, *control.shape[1:], generator=g)
+  garbage = torch.where(control, values, 1e6 * torch.randn(values.shape, generator=g))
+  outputs = []
+  for v in (values, garbage):
+    next_value = torch.where(s["done"], at_final, v[1:])
+    outputs.append(control_gae(s["reward"], v[:H], next_value, s["terminated"], s["done"], 0.995, 0.95))
+  rows = control[:H]
+  for clean, dirty in zip(*outputs, strict=True):
+    torch.testing.assert_close(dirty[rows], clean[rows], rtol=0, atol=1e-4)

@@ -246,7 +246,9 @@ class BodyGenPPO:
     self.obs_norm.update(rows_all.flatten(0, 1), row_keep.flatten())
     flat = lambda k: s[k].flatten(0, 1)  # noqa: E731  (the H + 1 states of rows, index, valid_rows, stage, gene)
     now = lambda k: s[k][:H].flatten(0, 1)  # noqa: E731
-    values = self._values(flat("rows"), flat("index"), flat("valid_rows"), flat("stage"), flat("gene")).view(H + 1, n)
+    # GAE reads V(s_t) of control states and V(s_t+1) of their successors unless the episode ended at t, and such a
+    # successor is a control state too: the control critic alone values the rollout (design states' entries go unread)
+    values = self._values(flat("rows"), flat("index"), flat("valid_rows"), STAGE_CONTROL, flat("gene")).view(H + 1, n)
     value, after = values[:H], values[1:]
     at_final = self._values(  # a finished episode's last state, under that episode's gene
       flat("final_rows"), flat("final_index"), flat("final_valid"), STAGE_CONTROL, now("gene")
