@@ -1,5 +1,32 @@
 """Test set-up: everything runs on the Warp CPU device, without Warp's per-module log lines."""
 
+import dataclasses
+
+import pytest
+import torch
 import warp as wp
 
+from gecode_warp.config import PPOConfig
+from gecode_warp.env import CoDesignEnv
+from gecode_warp.ppo.bodygen import BodyGenPPO
+
 wp.config.log_level = wp.LOG_WARNING
+
+
+@pytest.fixture
+def twin_learners():
+  """`make(**changes)` -> (env, reference, variant): two BodyGen learners on one fresh Crawler env of 8 worlds (batch
+  160, minibatch 32, 2 passes), the variant's `PPOConfig` with `changes`, both with the reference's networks."""
+
+  def make(**changes):
+    env = CoDesignEnv("crawler", 8, seed=0)
+    env.reset()
+    cfg = PPOConfig(batch=160, minibatch=32, passes=2)
+    torch.manual_seed(0)
+    reference = BodyGenPPO(env, cfg)
+    variant = BodyGenPPO(env, dataclasses.replace(cfg, **changes))
+    for name in ("policy", "critic"):
+      getattr(variant, name).load_state_dict(getattr(reference, name).state_dict())
+    return env, reference, variant
+
+  return make

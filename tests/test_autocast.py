@@ -1,29 +1,11 @@
 """`PPOConfig.bf16_autocast`: the networks run in bfloat16, what PPO computes from them stays float32 and near the
 float32 run's numbers (bfloat16 keeps 8 significant bits)."""
 
-import dataclasses
-
 import torch
 
-from gecode_warp.config import PPOConfig
-from gecode_warp.env import CoDesignEnv
-from gecode_warp.ppo.bodygen import BodyGenPPO
 
-
-def _learners():
-  env = CoDesignEnv("crawler", 8, seed=0)
-  env.reset()
-  cfg = PPOConfig(batch=160, minibatch=32, passes=2)
-  torch.manual_seed(0)
-  full = BodyGenPPO(env, cfg)
-  half = BodyGenPPO(env, dataclasses.replace(cfg, bf16_autocast=True))
-  for name in ("policy", "critic"):
-    getattr(half, name).load_state_dict(getattr(full, name).state_dict())
-  return env, full, half
-
-
-def test_autocast_outputs_are_float32_and_near_float32():
-  env, full, half = _learners()
+def test_autocast_outputs_are_float32_and_near_float32(twin_learners):
+  env, full, half = twin_learners(bf16_autocast=True)
   obs = env.obs
   rows = full.obs_norm(obs.limb_obs)
   for stage in range(3):
@@ -42,8 +24,8 @@ def test_autocast_outputs_are_float32_and_near_float32():
   assert log_prob.dtype == torch.float32 and actions.attributes.dtype == torch.float32
 
 
-def test_autocast_update_tracks_the_float32_update():
-  _, full, half = _learners()
+def test_autocast_update_tracks_the_float32_update(twin_learners):
+  _, full, half = twin_learners(bf16_autocast=True)
   start = [p.detach().clone() for p in full.policy.parameters()]
   full.collect()
   batch = full.build_batch()

@@ -1,15 +1,10 @@
 """Row-saving paths change no numbers: the transformer on valid rows only against the padded one, its root-only
 output against the root row of the full one, and a PPO update with `pack_rows` against one without."""
 
-import dataclasses
-
 import torch
 
-from gecode_warp.config import PPOConfig
-from gecode_warp.env import CoDesignEnv
 from gecode_warp.policies import LimbTransformer
 from gecode_warp.policies.transformer import RowPacking
-from gecode_warp.ppo.bodygen import BodyGenPPO
 
 
 def test_row_packing_round_trip():
@@ -67,16 +62,9 @@ def test_root_only_output_matches_the_full_root_row():
       torch.testing.assert_close(r, a, rtol=0, atol=1e-10)
 
 
-def test_packed_update_matches_padded():
+def test_packed_update_matches_padded(twin_learners):
   """Two updates of crawler (design and control minibatches, some mixed) with and without `pack_rows`."""
-  env = CoDesignEnv("crawler", 8, seed=0)
-  env.reset()
-  cfg = PPOConfig(batch=160, minibatch=32, passes=2)
-  torch.manual_seed(0)
-  padded = BodyGenPPO(env, cfg)
-  packed = BodyGenPPO(env, dataclasses.replace(cfg, pack_rows=True))
-  for name in ("policy", "critic"):
-    getattr(packed, name).load_state_dict(getattr(padded, name).state_dict())
+  env, padded, packed = twin_learners(pack_rows=True)
   for epoch in range(2):
     padded.collect()
     batch = padded.build_batch()
@@ -92,5 +80,7 @@ def test_packed_update_matches_padded():
       for a, p in zip(getattr(padded, net).parameters(), getattr(packed, net).parameters(), strict=True):
         torch.testing.assert_close(p, a, rtol=1e-4, atol=1e-5)  # float32 sums in another order, then Adam
   rows = batch.valid_rows.sum(1)
-  assert padded._capacity is None and packed._capacity % cfg.minibatch == 0
-  assert cfg.minibatch <= packed._capacity < cfg.minibatch * env.num_limbs and int(rows.max()) < env.num_limbs
+  assert padded._capacity is None and packed._capacity % packed.cfg.minibatch == 0
+  assert (
+    packed.cfg.minibatch <= packed._capacity < packed.cfg.minibatch * env.num_limbs and int(rows.max()) < env.num_limbs
+  )
