@@ -9,7 +9,7 @@ def test_autocast_outputs_are_float32_and_near_float32(twin_learners):
   obs = env.obs
   rows = full.obs_norm(obs.limb_obs)
   for stage in range(3):
-    with half.networks():
+    with half.autocast():
       dist = half.policy.distribution(stage, rows, obs.limb_index, obs.limb_valid)
       value = half.critic.stage_value(stage, rows, obs.limb_index, obs.limb_valid)
     reference = full.policy.distribution(stage, rows, obs.limb_index, obs.limb_valid)

@@ -153,7 +153,7 @@ class BodyGenPPO:
     """Hook after each update; device scalars to log (GeCode: the Morphogene update)."""
     return {}
 
-  def networks(self):
+  def autocast(self):
     """Context of every policy and critic evaluation: bfloat16 autocast with `cfg.bf16_autocast`, else nothing.
     The weight-cast cache stays off, as CUDA-graph capture of the minibatch steps requires."""
     if not self.cfg.bf16_autocast:
@@ -163,7 +163,7 @@ class BodyGenPPO:
   def act(self, obs, deterministic: bool = False, gene: torch.Tensor | None = None) -> tuple[EnvActions, torch.Tensor]:
     """Actions and [N] log-probabilities for the env's current observation (no host sync)."""
     gene = self.current_gene() if gene is None else gene
-    with torch.no_grad(), self.networks():
+    with torch.no_grad(), self.autocast():
       rows = self.obs_norm(obs.limb_obs)
       return self.policy.sample_all_stages(
         rows, obs.limb_index, obs.limb_valid, obs.stage, deterministic, gene=self._g(gene)
@@ -223,7 +223,7 @@ class BodyGenPPO:
   def _values(self, rows, index, valid, stage: torch.Tensor | int, gene) -> torch.Tensor:
     """Critic values in return units ([M]), each state scaled by its stage's tracker. `stage` is [M] int64 (every
     stage network runs on every state, no host sync) or one stage for all M states (only its network runs)."""
-    with torch.no_grad(), self.networks():
+    with torch.no_grad(), self.autocast():
       rows, gene = self.obs_norm(rows), self._g(gene)
       if isinstance(stage, int):
         scale = self.control_scale if stage == STAGE_CONTROL else self.design_scale
@@ -343,7 +343,7 @@ class BodyGenPPO:
     value_loss = self._critic_step(mb, rows, parts)
     actions = (mb.topology, mb.attributes, mb.control)
     log_probs, entropies = [], []
-    with self.networks():
+    with self.autocast():
       for st, a, b in parts:
         lp, ent = self.policy.stage_log_prob(
           st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b]), self._capacity
@@ -358,7 +358,7 @@ class BodyGenPPO:
     self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
 
   def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts) -> torch.Tensor:
-    with self.networks():
+    with self.autocast():
       pred = torch.cat(
         [
           self.critic.stage_value(
