@@ -3,10 +3,10 @@
 For each task, profiles `--steps` eager `CoDesignEnv.step` calls of `--num-worlds` worlds (random actions as in
 `env_throughput.py`, after `--warmup` steps that de-synchronise the worlds' stages), then `--steps` raw physics steps
 (frame_skip `mujoco_warp.step` calls) of the same model and data under the env's own controls (replayed as in
-`env_throughput.py`), with the torch profiler (CUPTI sees the Warp and mujoco_warp kernels too). It prints the device ms per step of both and, per kernel name, the env step's device time
-minus the physics' (the kernels of observations, rewards, design commits and resets, and the physics kernels the env
-runs more of), largest first. Kernels run eagerly, so launch gaps are not counted: `env_throughput.py` times the
-graphed step.
+`env_throughput.py`), with the torch profiler (CUPTI sees the Warp and mujoco_warp kernels too). It prints the device
+ms per step of both and, per kernel name, the env step's device time minus the physics' (the kernels of
+observations, rewards, design commits and resets, and the physics kernels the env runs more of), largest first.
+Kernels run eagerly, so launch gaps are not counted: `env_throughput.py` times the graphed step.
 
     python bench/env_profile.py --tasks crawler walker-hard --num-worlds 4096
 """
