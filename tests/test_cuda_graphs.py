@@ -73,7 +73,9 @@ def test_graphed_update_matches_eager(algo, pack_rows, bf16):
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
   cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows, bf16_autocast=bf16)
-  tol = {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}  # bf16 rounds atomics' last bits
+  tol = (
+    {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}
+  )  # a last-bit atomics difference can flip a bf16 rounding
   torch.manual_seed(0)
   graphed = _learner(algo, env, cfg)
   eager = _learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False))
