@@ -2,8 +2,8 @@
 
 Collects `--epochs` epochs of `BodyGenPPO` on the env (BodyGen's settings), builds the batch, then times
 `--steps` eager minibatch steps (critic and actor: forward, backward, gradient clip, Adam) of `--minibatch` states
-of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores, "bf16": the
-step under bfloat16 autocast, as `--ppo.bf16-autocast` trains) and each row layout in `--rows` ("padded": all B x L
+of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores, "bf16": TF32
+and the learner's `--ppo.bf16-autocast`) and each row layout in `--rows` ("padded": all B x L
 rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`), and prints:
 
 1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import math
 import time
 
@@ -55,15 +56,16 @@ def use_layout(ppo: BodyGenPPO, mb: Batch, layout: str) -> None:
 
 
 @contextlib.contextmanager
-def precision(name: str, device: torch.device):
-  """Matmuls at `name`: a float32 matmul precision, or "bf16" (TF32 matmuls under bfloat16 autocast)."""
-  previous = torch.get_float32_matmul_precision()
+def precision(name: str, ppo: BodyGenPPO):
+  """Matmuls at `name`: a float32 matmul precision, or "bf16" (TF32 matmuls, the learner's `bf16_autocast` on)."""
+  previous, cfg = torch.get_float32_matmul_precision(), ppo.cfg
   torch.set_float32_matmul_precision("high" if name == "bf16" else name)
+  ppo.cfg = dataclasses.replace(cfg, bf16_autocast=name == "bf16")
   try:
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=name == "bf16"):
-      yield
+    yield
   finally:
     torch.set_float32_matmul_precision(previous)
+    ppo.cfg = cfg
 
 
 def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int, layout: str) -> float:
@@ -169,7 +171,7 @@ def main() -> None:
   )
   for matmul in args.matmul:
     for layout in args.rows:
-      with precision(matmul, env.device):
+      with precision(matmul, ppo):
         ms = {
           st: time_steps(ppo, mb, st, args.steps, args.warmup, layout) if mb is not None else math.nan
           for st, mb in minibatches.items()
@@ -185,7 +187,7 @@ def main() -> None:
     return
   for matmul, layout in dict.fromkeys([(args.matmul[0], args.rows[0]), (args.matmul[-1], args.rows[-1])]):
     print(f"\ncontrol-stage minibatch step, matmul {matmul}, {layout} rows, {args.profile_steps} steps:\n")
-    with precision(matmul, env.device):
+    with precision(matmul, ppo):
       print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top, layout))
 
 
