@@ -1,12 +1,15 @@
 """The vectorised co-design env: golden observations, rewards, terminations, resets, parity."""
 
 import math
+import subprocess
+import sys
 
 import mujoco
 import numpy as np
 import pytest
 import torch
 
+import gecode_warp
 from gecode_warp import TASK_NAMES, DesignSpace, get_task
 from gecode_warp.env import CoDesignEnv, EnvActions
 from gecode_warp.export import export_mjcf
@@ -27,6 +30,19 @@ def to_control(env, actions=None):
     obs, *_ = env.step(actions or zeros(env))
   assert (obs.stage == 2).all()
   return obs
+
+
+def test_package_exports_the_env_lazily():
+  """`gecode_warp.CoDesignEnv` is the env class, and importing the package alone does not load mujoco_warp."""
+  code = (
+    "import sys, gecode_warp; loaded = 'gecode_warp.env' in sys.modules or 'mujoco_warp' in sys.modules; "
+    "from gecode_warp import CoDesignEnv, EnvActions, EnvObs; import gecode_warp.env as env; "
+    "print(loaded, CoDesignEnv is env.CoDesignEnv, EnvActions is env.EnvActions, EnvObs is env.EnvObs)"
+  )
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+  assert out == ["False", "True", "True", "True"]
+  with pytest.raises(AttributeError, match="no attribute 'Env'"):
+    gecode_warp.Env  # noqa: B018
 
 
 GOLDEN_ROOT = {
