@@ -7,12 +7,14 @@
 #                                        layout, the env step's device time by kernel against the raw physics, then
 #                                        where the PPO update's time goes (minibatch steps by stage and precision)
 #   bash bench/gpu_evidence.sh core      tests, then update (one 10-min call on a fresh machine, if the tests take <4 min)
+#   bash bench/gpu_evidence.sh compile   train throughput with the update's networks compiled (--ppo.compile) and
+#                                        eager, rows packed, TF32 and bf16
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off), G= (extra train flags, e.g. "--step-graph") and RT= (tasks
 # whose RAE is trained after the runs, e.g. "walker-hard").
 set -u
-mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|core|codesign}
+mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|core|compile|codesign}
 OUT=${OUT:-bench/results/gpu_evidence}
 mkdir -p "$OUT/logs"
 : > "$OUT/logs/summary.txt"  # this invocation's runs only
@@ -59,6 +61,9 @@ case $mode in
   core)
     tests
     update ;;
+  compile)
+    run train_compile 300 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 2 --epochs 2 \
+      --step-graph --update-modes graphs --matmul high bf16 --rows packed --compile eager compiled ;;
   codesign)
     I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-} RT=${RT:-}
     enc=${ENC:-}
@@ -74,7 +79,7 @@ case $mode in
       run "$algo" "$T" python3 -m gecode_warp.train "${flags[@]}" $G
     done
     for task in $RT; do rae "$task"; done ;;
-  *) echo "unknown mode '$mode' (tests, min, full, update, core, codesign)"; exit 2 ;;
+  *) echo "unknown mode '$mode' (tests, min, full, update, core, compile, codesign)"; exit 2 ;;
 esac
 for name in "${ran[@]}"; do echo "== $OUT/logs/$name.log"; tail -n 14 "$OUT/logs/$name.log"; done
 cat "$OUT/logs/summary.txt"

@@ -6,7 +6,8 @@ device synchronisation around each, and extrapolates the wall-clock of a 50 M-in
 (target on one H100: at most 20 minutes). On CUDA it measures the update both with CUDA-graphed
 minibatch steps and fully eager (the baseline), each with fresh networks on the same env, for every
 float32 matmul precision in `--matmul` (bf16: TF32 matmuls under bfloat16 autocast, `--ppo.bf16-autocast`) and row
-layout in `--rows` (`--ppo.pack-rows`).
+layout in `--rows` (`--ppo.pack-rows`), and with the update's networks eager or compiled (`--compile`,
+`--ppo.compile`; a compiled variant's first warm-up epoch includes the compilation).
 
     python bench/train_throughput.py --task crawler --num-worlds 4096
 """
@@ -55,6 +56,9 @@ def main() -> None:
     help="float32 matmul precision, or bf16: TF32 matmuls and the networks under bfloat16 autocast (--ppo.bf16-autocast)",
   )
   parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded"])
+  parser.add_argument(
+    "--compile", nargs="+", choices=["eager", "compiled"], default=["eager"], help="the update's network evaluations"
+  )
   args = parser.parse_args()
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, step_graph=args.step_graph)
@@ -62,10 +66,11 @@ def main() -> None:
   name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
   env_graph = env.graph_mode or "-"
   print(
-    "| task | worlds | device | env graph | update | matmul | rows | horizon | rollout s/epoch | update s/epoch |"
-    " steps/s (rollout) | steps/s (train) | 50 M run (min) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "| task | worlds | device | env graph | update | matmul | rows | networks | horizon | rollout s/epoch |"
+    " update s/epoch | steps/s (rollout) | steps/s (train) | 50 M run (min) |"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
-  for mode, precision, rows in itertools.product(modes, args.matmul, args.rows):
+  for mode, precision, rows, networks in itertools.product(modes, args.matmul, args.rows, args.compile):
     torch.set_float32_matmul_precision("high" if precision == "bf16" else precision)
     cfg = PPOConfig(
       batch=args.batch,
@@ -74,8 +79,9 @@ def main() -> None:
       cuda_graphs=mode == "graphs",
       pack_rows=rows == "packed",
       bf16_autocast=precision == "bf16",
+      compile=networks == "compiled",
     )
-    row = f"| {args.task} | {args.num_worlds} | {name} | {env_graph} | {mode} | {precision} | {rows} "
+    row = f"| {args.task} | {args.num_worlds} | {name} | {env_graph} | {mode} | {precision} | {rows} | {networks} "
     measure(args, env, BodyGenPPO(env, cfg), row)
 
 

@@ -38,6 +38,11 @@ class PPOConfig:
     " losses, parameters and optimiser states stay float32; opt-in until timed on a GPU)",
     default=False,
   )
+  compile: bool = _help(
+    "torch.compile the policy and critic evaluations of the update's minibatch steps (forward and backward; the first"
+    " steps of each stage and row capacity compile; opt-in until timed on a GPU)",
+    default=False,
+  )
 
 
 @dataclass(kw_only=True)

@@ -66,19 +66,28 @@ def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
 
 @cuda_only
 @pytest.mark.parametrize(
-  ("algo", "pack_rows", "bf16"),
-  [("bodygen", False, False), ("gecode", False, False), ("bodygen", True, False), ("bodygen", True, True)],
+  ("algo", "pack_rows", "bf16", "compiled"),
+  [
+    ("bodygen", False, False, False),
+    ("gecode", False, False, False),
+    ("bodygen", True, False, False),
+    ("bodygen", True, True, False),
+    ("bodygen", True, False, True),
+  ],
 )
-def test_graphed_update_matches_eager(algo, pack_rows, bf16):
+def test_graphed_update_matches_eager(algo, pack_rows, bf16, compiled):
+  """Two updates with graphed minibatch steps (compiled networks in them with `compiled`) against eager ones."""
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
-  cfg = PPOConfig(batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows, bf16_autocast=bf16)
+  cfg = PPOConfig(
+    batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows, bf16_autocast=bf16, compile=compiled
+  )
   tol = (
     {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}
   )  # a last-bit atomics difference can flip a bf16 rounding
   torch.manual_seed(0)
   graphed = _learner(algo, env, cfg)
-  eager = _learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False))
+  eager = _learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False, compile=False))
   assert graphed.graphs is not None and eager.graphs is None
   for epoch in range(2):  # the second update replays graphs captured in the first
     graphed.collect()

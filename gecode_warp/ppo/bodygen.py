@@ -75,6 +75,12 @@ class BodyGenPPO:
     self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr, capturable=graphs, fused=True)
     self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr, capturable=graphs, fused=True)
     self._loss_sum = torch.zeros(len(_LOSSES), device=dev)  # summed over an update's minibatch steps
+    # `cfg.compile`: the network evaluations of single-stage minibatch steps, inductor-compiled. Their shapes are fixed,
+    # so each stage compiles once, and once more (with a symbolic size) when the row capacity first changes; mixed-stage
+    # steps, whose slices vary in size and offset, evaluate eagerly
+    self._compiled = (
+      (torch.compile(self.policy.stage_log_prob), torch.compile(self.critic.stage_value)) if cfg.compile else None
+    )
     self.graphs = MinibatchGraphs(self._minibatch_step, cfg.minibatch) if graphs else None
     self._capacity: int | None = None  # packed rows per minibatch step (`cfg.pack_rows`), set by each update
     n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
@@ -345,7 +351,7 @@ class BodyGenPPO:
     log_probs, entropies = [], []
     with self.autocast():
       for st, a, b in parts:
-        lp, ent = self.policy.stage_log_prob(
+        lp, ent = self._networks(parts)[0](
           st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b]), self._capacity
         )
         log_probs.append(lp)
@@ -357,11 +363,17 @@ class BodyGenPPO:
     clip_fraction = ((ratio - 1.0).abs() > self.cfg.clip).float().mean()
     self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
 
+  def _networks(self, parts: Parts) -> tuple:
+    """(stage_log_prob, stage_value) of a minibatch step on `parts`: compiled for one stage with `cfg.compile`."""
+    if self._compiled is not None and len(parts) == 1:
+      return self._compiled
+    return self.policy.stage_log_prob, self.critic.stage_value
+
   def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts) -> torch.Tensor:
     with self.autocast():
       pred = torch.cat(
         [
-          self.critic.stage_value(
+          self._networks(parts)[1](
             st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]), self._capacity
           )
           for st, a, b in parts
