@@ -39,8 +39,9 @@ class PPOConfig:
     default=False,
   )
   compile: bool = _help(
-    "torch.compile the policy and critic evaluations of the update's minibatch steps (forward and backward; the first"
-    " steps of each stage and row capacity compile; opt-in until timed on a GPU)",
+    "torch.compile the policy and critic evaluations of the update's single-stage minibatch steps (forward and"
+    " backward; each stage compiles in its first steps, and once more when the packed row capacity first changes;"
+    " opt-in until timed on a GPU)",
     default=False,
   )
 

@@ -9,7 +9,8 @@ shuffles the batch, orders it by stage and takes one critic and one actor step p
 The only host transfer of an update is one [3] tensor of per-stage state counts, from which every
 minibatch's stage slices follow (with `pack_rows`, one [4] tensor: the counts and the most valid rows
 any minibatch holds, the capacity into which the minibatch steps pack their per-row layers). On CUDA
-(one process), single-stage minibatch steps replay CUDA graphs (`MinibatchGraphs`).
+(one process), single-stage minibatch steps replay CUDA graphs (`MinibatchGraphs`); with `compile`, their network
+evaluations are inductor-compiled.
 """
 
 from __future__ import annotations
