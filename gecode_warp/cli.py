@@ -56,7 +56,10 @@ def _build(cls, values: dict[str, Any], prefix: str):
 
 
 def parse_config(cls, argv: list[str] | None = None, description: str | None = None):
-  """Parse `argv` into an instance of the dataclass `cls`."""
+  """Parse `argv` into an instance of the dataclass `cls`; a value its config rejects (ValueError) is a usage error."""
   parser = argparse.ArgumentParser(description=description or cls.__doc__)
   _add_fields(parser, cls, "")
-  return _build(cls, vars(parser.parse_args(argv)), "")
+  try:
+    return _build(cls, vars(parser.parse_args(argv)), "")
+  except ValueError as e:
+    parser.error(str(e))

@@ -5,12 +5,34 @@ Defaults are BodyGen's recipe [12.1] and the paper's hyper-parameter table.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
+
+from .tasks import TASK_NAMES
+
+Rule = tuple[Callable[[Any], bool], str]  # (test of a field's value, what the test asks for)
+_POSITIVE: Rule = (lambda v: v > 0, "> 0")
+_COUNT: Rule = (lambda v: v >= 1, ">= 1")
+_NON_NEGATIVE: Rule = (lambda v: v >= 0, ">= 0")
+_FRACTION: Rule = (lambda v: 0 <= v <= 1, "in [0, 1]")
+_TASK: Rule = (lambda v: v in TASK_NAMES, f"one of {', '.join(TASK_NAMES)}")
 
 
 def _help(text: str, **kw):
   return field(metadata={"help": text}, **kw)
+
+
+def _optional(rule: Rule) -> Rule:
+  return (lambda v: v is None or rule[0](v), f"None or {rule[1]}")
+
+
+def _check(cfg, **rules: Rule) -> None:
+  """Raise ValueError naming the first field of `cfg` whose value breaks its rule (NaN breaks every rule)."""
+  for name, (test, wording) in rules.items():
+    value = getattr(cfg, name)
+    if not test(value):
+      raise ValueError(f"{type(cfg).__name__}.{name} must be {wording}, got {value!r}")
 
 
 @dataclass(kw_only=True)
@@ -45,6 +67,20 @@ class PPOConfig:
     default=False,
   )
 
+  def __post_init__(self):
+    _check(
+      self,
+      gamma=_FRACTION,
+      gae_lambda=_FRACTION,
+      clip=_POSITIVE,
+      policy_lr=_POSITIVE,
+      value_lr=_POSITIVE,
+      grad_clip=_POSITIVE,
+      passes=_COUNT,
+      minibatch=_COUNT,
+      batch=_COUNT,
+    )
+
 
 @dataclass(kw_only=True)
 class GeCodeConfig:
@@ -69,6 +105,18 @@ class GeCodeConfig:
   gene2brain: bool = _help("condition the control policy on the Morphogene", default=True)
   direct_concat: bool = _help("ablation: concatenate the Morphogene itself instead of AdaConcat", default=False)
   gene_update: bool = _help("move and eliminate anchors every epoch", default=True)
+
+  def __post_init__(self):
+    _check(
+      self,
+      num_genes=_COUNT,
+      tau_sim=(lambda v: -1 <= v <= 1, "a cosine similarity in [-1, 1]"),
+      lambda_hit=_NON_NEGATIVE,
+      eta=(lambda v: 0 < v <= 1, "in (0, 1]"),
+      min_hits=_NON_NEGATIVE,
+      top_n=_COUNT,
+      elimination_warmup=_optional(_NON_NEGATIVE),
+    )
 
 
 @dataclass(kw_only=True)
@@ -101,3 +149,15 @@ class TrainConfig:
   eval_every: int = _help("epochs between deterministic evaluations logged during training (0: never)", default=0)
   ppo: PPOConfig = field(default_factory=PPOConfig)
   gecode: GeCodeConfig = field(default_factory=GeCodeConfig)
+
+  def __post_init__(self):
+    _check(
+      self,
+      task=_TASK,
+      num_worlds=_optional(_COUNT),
+      interactions=_COUNT,
+      log_every=_COUNT,
+      checkpoint_every=_COUNT,
+      eval_episodes=_COUNT,
+      eval_every=_NON_NEGATIVE,
+    )

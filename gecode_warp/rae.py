@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from .cli import parse_config
-from .config import _help
+from .config import _COUNT, _TASK, _check, _help
 from .design import DesignSpace
 from .morphogene.data import MorphologyDataset
 from .morphogene.rae import RAEConfig, evaluate_rae, save_encoder, train_rae
@@ -39,6 +39,10 @@ class RAERunConfig(RAEConfig):
   seed: int = _help("random seed (model init, data, batches, triplets)", default=0)
   eval_size: int = _help("held-out random designs for the evaluation", default=10_000)
   spearman_pairs: int = _help("random design pairs of the Spearman correlation", default=10_000)
+
+  def __post_init__(self):
+    super().__post_init__()
+    _check(self, task=_TASK, eval_size=(lambda v: v >= 2, ">= 2 (1-NN needs a neighbour)"), spearman_pairs=_COUNT)
 
 
 def _write_json(path: Path, value: dict) -> None:

@@ -36,12 +36,8 @@ CHECKPOINT = "checkpoint.pt"
 def resolve(cfg: TrainConfig) -> TrainConfig:
   """Fill the defaults: CUDA if available, else CPU with a small world count; GeCode's encoder path (checked)."""
   device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
-  worlds = cfg.num_worlds or (4096 if device.startswith("cuda") else 16)
-  if worlds < 1:
-    raise ValueError(f"num_worlds must be >= 1, got {worlds}")
+  worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if device.startswith("cuda") else 16)
   gecode = cfg.gecode
-  if gecode.elimination_warmup is not None and gecode.elimination_warmup < 0:
-    raise ValueError(f"gecode.elimination_warmup must be >= 0, got {gecode.elimination_warmup}")
   if cfg.algo == "gecode":
     encoder = gecode.encoder or f"runs/rae/{cfg.task}/encoder.pt"
     if not Path(encoder).is_file():

@@ -1,9 +1,13 @@
 """The dataclass-generated CLI."""
 
+import dataclasses
+
 import pytest
 
 from gecode_warp.cli import parse_config
-from gecode_warp.config import TrainConfig
+from gecode_warp.config import GeCodeConfig, PPOConfig, TrainConfig
+from gecode_warp.morphogene.rae import RAEConfig
+from gecode_warp.rae import RAERunConfig
 
 
 def test_defaults_and_nested_flags():
@@ -30,3 +34,33 @@ def test_help_lists_every_field(capsys):
   for flag in ("--task", "--num-worlds", "--ppo.gamma", "--ppo.minibatch", "--resume", "--eval"):
     assert flag in out
   assert "discount of the control-stage GAE (default: 0.995)" in out
+
+
+@pytest.mark.parametrize(
+  ("argv", "message"),
+  [
+    (["--num-worlds", "0"], "TrainConfig.num_worlds must be None or >= 1, got 0"),
+    (["--task", "nope"], "TrainConfig.task must be one of crawler, stepper,"),
+    (["--ppo.minibatch", "0"], "PPOConfig.minibatch must be >= 1, got 0"),
+    (["--ppo.gamma", "nan"], "PPOConfig.gamma must be in [0, 1], got nan"),
+    (["--ppo.policy-lr=-1e-4"], "PPOConfig.policy_lr must be > 0, got -0.0001"),
+    (["--gecode.eta", "0"], "GeCodeConfig.eta must be in (0, 1], got 0.0"),
+    (["--gecode.elimination-warmup=-1"], "GeCodeConfig.elimination_warmup must be None or >= 0, got -1"),
+  ],
+)
+def test_out_of_range_values_are_usage_errors(capsys, argv, message):
+  with pytest.raises(SystemExit) as exit_info:
+    parse_config(TrainConfig, argv)
+  assert exit_info.value.code == 2
+  assert message in capsys.readouterr().err
+
+
+def test_configs_reject_bad_values_when_built_in_code():
+  with pytest.raises(ValueError, match=r"PPOConfig.passes must be >= 1, got 0"):
+    PPOConfig(passes=0)
+  with pytest.raises(ValueError, match=r"GeCodeConfig.num_genes must be >= 1, got 0"):
+    dataclasses.replace(GeCodeConfig(), num_genes=0)
+  with pytest.raises(ValueError, match=r"RAEConfig.token_dim must be a positive multiple of heads \(3\), got 128"):
+    RAEConfig(heads=3)
+  with pytest.raises(ValueError, match=r"RAERunConfig.eval_size must be >= 2"):
+    RAERunConfig(eval_size=1)

@@ -91,8 +91,6 @@ def test_ablation_flags_and_missing_encoder(encoder, tmp_path, monkeypatch):
   monkeypatch.chdir(tmp_path)  # GeCode is the default algorithm; its default encoder path does not exist here
   with pytest.raises(FileNotFoundError, match="runs/rae/cheetah/encoder.pt is not a file"):
     train_main(["--task", "cheetah", "--num-worlds", "4", "--run-dir", str(tmp_path / "x")])
-  with pytest.raises(ValueError, match="elimination_warmup must be >= 0, got -3"):
-    train_main(args(encoder, tmp_path / "x", 60) + ["--gecode.elimination-warmup", "-3"])
   with pytest.raises(FileNotFoundError, match="nope.pt is not a file"):
     train_main(["--task", "cheetah", "--gecode.encoder", str(tmp_path / "nope.pt"), "--run-dir", str(tmp_path / "x")])
 

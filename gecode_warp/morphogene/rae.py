@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import _help
+from ..config import _COUNT, _NON_NEGATIVE, _POSITIVE, _check, _help
 from ..design import DesignSpace
 from .data import MORPH_DIM, MorphologyDataset, TreeDistanceTable
 from .trees import tree_edit_distance
@@ -60,6 +60,27 @@ class RAEConfig:
   batch: int = _help("designs per batch", default=2048)
   epochs: int = _help("passes over the data set", default=100)
   dataset_size: int = _help("random valid designs to train on", default=100_000)
+
+  def __post_init__(self):
+    _check(
+      self,
+      token_dim=(lambda v: v >= 1 and v % self.heads == 0, f"a positive multiple of heads ({self.heads})"),
+      code_dim=_COUNT,
+      layers=_COUNT,
+      heads=_COUNT,
+      lambda_mask=_NON_NEGATIVE,
+      lambda_reg=_NON_NEGATIVE,
+      lambda_topo=_NON_NEGATIVE,
+      tau_topo=_POSITIVE,
+      lambda_tree=_NON_NEGATIVE,
+      delta_tree=_NON_NEGATIVE,
+      max_triplets=_COUNT,
+      tree_candidates=_COUNT,
+      lr=_POSITIVE,
+      batch=(lambda v: v >= 2, ">= 2 (the contrastive and triplet losses compare designs within a batch)"),
+      epochs=_COUNT,
+      dataset_size=(lambda v: v >= 2, ">= 2"),
+    )
 
 
 # ------------------------------------------------------------------------------------------ model
