@@ -11,23 +11,23 @@ from typing import Any, Literal
 
 from .tasks import TASK_NAMES
 
-Rule = tuple[Callable[[Any], bool], str]  # (test of a field's value, what the test asks for)
-_POSITIVE: Rule = (lambda v: v > 0, "> 0")
-_COUNT: Rule = (lambda v: v >= 1, ">= 1")
-_NON_NEGATIVE: Rule = (lambda v: v >= 0, ">= 0")
-_FRACTION: Rule = (lambda v: 0 <= v <= 1, "in [0, 1]")
-_TASK: Rule = (lambda v: v in TASK_NAMES, f"one of {', '.join(TASK_NAMES)}")
+_Rule = tuple[Callable[[Any], bool], str]  # (test of a field's value, what the test asks for)
+_POSITIVE: _Rule = (lambda v: v > 0, "> 0")
+_COUNT: _Rule = (lambda v: v >= 1, ">= 1")
+_NON_NEGATIVE: _Rule = (lambda v: v >= 0, ">= 0")
+_FRACTION: _Rule = (lambda v: 0 <= v <= 1, "in [0, 1]")
+_TASK: _Rule = (lambda v: v in TASK_NAMES, f"one of {', '.join(TASK_NAMES)}")
 
 
 def _help(text: str, **kw):
   return field(metadata={"help": text}, **kw)
 
 
-def _optional(rule: Rule) -> Rule:
+def _optional(rule: _Rule) -> _Rule:
   return (lambda v: v is None or rule[0](v), f"None or {rule[1]}")
 
 
-def _check(cfg, **rules: Rule) -> None:
+def _check(cfg, **rules: _Rule) -> None:
   """Raise ValueError naming the first field of `cfg` whose value breaks its rule (NaN breaks every rule)."""
   for name, (test, wording) in rules.items():
     value = getattr(cfg, name)
