@@ -30,3 +30,22 @@ def twin_learners():
     return env, reference, variant
 
   return make
+
+
+@pytest.fixture
+def twin_update():
+  """`run(reference, variant, seed=0)` -> (batch, reference losses, variant losses): one rollout of the reference and
+  its batch, whose normalisers the variant then loads, and one update of each learner on that batch under `seed`."""
+
+  def run(reference, variant, seed=0):
+    reference.collect()
+    batch = reference.build_batch()
+    for name in ("obs_norm", "design_scale", "control_scale"):
+      getattr(variant, name).load_state_dict(getattr(reference, name).state_dict())
+    results = []
+    for ppo in (reference, variant):
+      torch.manual_seed(seed)
+      results.append(ppo.update(batch))
+    return batch, *results
+
+  return run

@@ -24,20 +24,13 @@ def test_autocast_outputs_are_float32_and_near_float32(twin_learners):
   assert log_prob.dtype == torch.float32 and actions.attributes.dtype == torch.float32
 
 
-def test_autocast_update_tracks_the_float32_update(twin_learners):
+def test_autocast_update_tracks_the_float32_update(twin_learners, twin_update):
   _, full, half = twin_learners(bf16_autocast=True)
   start = [p.detach().clone() for p in full.policy.parameters()]
-  full.collect()
-  batch = full.build_batch()
-  for name in ("obs_norm", "design_scale", "control_scale"):
-    getattr(half, name).load_state_dict(getattr(full, name).state_dict())
-  results = []
-  for ppo in (full, half):
-    torch.manual_seed(0)
-    results.append(ppo.update(batch))
-  for key, value in results[0].items():
-    assert torch.isfinite(results[1][key]), key
-    torch.testing.assert_close(results[1][key], value, rtol=0.05, atol=0.01, msg=key)
+  _, expected, result = twin_update(full, half)
+  for key, value in expected.items():
+    assert torch.isfinite(result[key]), key
+    torch.testing.assert_close(result[key], value, rtol=0.05, atol=0.01, msg=key)
   assert all(p.dtype == torch.float32 for p in half.policy.parameters())
   steps = [
     torch.cat([(p.detach() - p0).flatten() for p, p0 in zip(ppo.policy.parameters(), start, strict=True)])

@@ -4,23 +4,16 @@ import torch
 from torch._dynamo.utils import counters
 
 
-def test_compiled_update_matches_eager(twin_learners):
+def test_compiled_update_matches_eager(twin_learners, twin_update):
   """One update of crawler (design and control minibatches, some mixed, rows packed) compiled against eager."""
   torch._dynamo.reset()
   counters.clear()
   _, eager, compiled = twin_learners(compile=True, pack_rows=True)
-  eager.collect()
-  batch = eager.build_batch()
-  for name in ("obs_norm", "design_scale", "control_scale"):
-    getattr(compiled, name).load_state_dict(getattr(eager, name).state_dict())
-  results = []
-  for ppo in (eager, compiled):
-    torch.manual_seed(0)
-    results.append(ppo.update(batch))
+  _, expected, result = twin_update(eager, compiled)
   assert counters["stats"]["unique_graphs"] >= 2  # both evaluations were captured, without falling back to eager
   assert not counters["graph_break"]
-  for key, value in results[0].items():
-    torch.testing.assert_close(results[1][key], value, rtol=1e-4, atol=1e-5, msg=key)
+  for key, value in expected.items():
+    torch.testing.assert_close(result[key], value, rtol=1e-4, atol=1e-5, msg=key)
   for net in ("policy", "critic"):
     for a, p in zip(getattr(eager, net).parameters(), getattr(compiled, net).parameters(), strict=True):
       torch.testing.assert_close(p, a, rtol=1e-4, atol=1e-5)

@@ -62,20 +62,13 @@ def test_root_only_output_matches_the_full_root_row():
       torch.testing.assert_close(r, a, rtol=0, atol=1e-10)
 
 
-def test_packed_update_matches_padded(twin_learners):
+def test_packed_update_matches_padded(twin_learners, twin_update):
   """Two updates of crawler (design and control minibatches, some mixed) with and without `pack_rows`."""
   env, padded, packed = twin_learners(pack_rows=True)
   for epoch in range(2):
-    padded.collect()
-    batch = padded.build_batch()
-    for name in ("obs_norm", "design_scale", "control_scale"):
-      getattr(packed, name).load_state_dict(getattr(padded, name).state_dict())
-    results = []
-    for ppo in (padded, packed):
-      torch.manual_seed(epoch)
-      results.append(ppo.update(batch))
-    for key, value in results[0].items():
-      torch.testing.assert_close(results[1][key], value, rtol=1e-4, atol=1e-5, msg=key)
+    batch, expected, result = twin_update(padded, packed, seed=epoch)
+    for key, value in expected.items():
+      torch.testing.assert_close(result[key], value, rtol=1e-4, atol=1e-5, msg=key)
     for net in ("policy", "critic"):
       for a, p in zip(getattr(padded, net).parameters(), getattr(packed, net).parameters(), strict=True):
         torch.testing.assert_close(p, a, rtol=1e-4, atol=1e-5)  # float32 sums in another order, then Adam
