@@ -19,6 +19,17 @@ _FRACTION: _Rule = (lambda v: 0 <= v <= 1, "in [0, 1]")
 _TASK: _Rule = (lambda v: v in TASK_NAMES, f"one of {', '.join(TASK_NAMES)}")
 
 
+# the Morphogene hyper-parameters, shared by the CLI's `GeCodeConfig` and the algorithm's `MorphogeneConfig`
+_GENE_RULES: dict[str, _Rule] = {
+  "num_genes": _COUNT,
+  "tau_sim": (lambda v: -1 <= v <= 1, "a cosine similarity in [-1, 1]"),
+  "lambda_hit": _NON_NEGATIVE,
+  "eta": (lambda v: 0 < v <= 1, "in (0, 1]"),
+  "min_hits": _NON_NEGATIVE,
+  "top_n": _COUNT,
+}
+
+
 def _help(text: str, **kw):
   return field(metadata={"help": text}, **kw)
 
@@ -107,16 +118,7 @@ class GeCodeConfig:
   gene_update: bool = _help("move and eliminate anchors every epoch", default=True)
 
   def __post_init__(self):
-    _check(
-      self,
-      num_genes=_COUNT,
-      tau_sim=(lambda v: -1 <= v <= 1, "a cosine similarity in [-1, 1]"),
-      lambda_hit=_NON_NEGATIVE,
-      eta=(lambda v: 0 < v <= 1, "in (0, 1]"),
-      min_hits=_NON_NEGATIVE,
-      top_n=_COUNT,
-      elimination_warmup=_optional(_NON_NEGATIVE),
-    )
+    _check(self, **_GENE_RULES, elimination_warmup=_optional(_NON_NEGATIVE))
 
 
 @dataclass(kw_only=True)

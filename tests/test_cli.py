@@ -6,6 +6,7 @@ import pytest
 
 from gecode_warp.cli import parse_config
 from gecode_warp.config import GeCodeConfig, PPOConfig, TrainConfig
+from gecode_warp.morphogene.genes import MorphogeneConfig
 from gecode_warp.morphogene.rae import RAEConfig
 from gecode_warp.rae import RAERunConfig
 
@@ -60,6 +61,8 @@ def test_configs_reject_bad_values_when_built_in_code():
     PPOConfig(passes=0)
   with pytest.raises(ValueError, match=r"GeCodeConfig.num_genes must be >= 1, got 0"):
     dataclasses.replace(GeCodeConfig(), num_genes=0)
+  with pytest.raises(ValueError, match=r"MorphogeneConfig.eta must be in \(0, 1\], got 2"):
+    MorphogeneConfig(eta=2)
   with pytest.raises(ValueError, match=r"RAEConfig.token_dim must be a positive multiple of heads \(3\), got 128"):
     RAEConfig(heads=3)
   with pytest.raises(ValueError, match=r"RAERunConfig.eval_size must be >= 2"):

@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..config import _GENE_RULES, _POSITIVE, _check
+
 
 @dataclass(frozen=True, kw_only=True)
 class MorphogeneConfig:
@@ -35,6 +37,7 @@ class MorphogeneConfig:
   warmup_episodes: int | None = None
 
   def __post_init__(self):
+    _check(self, **_GENE_RULES, temperature=_POSITIVE)
     if self.warmup_episodes is not None and self.warmup_episodes < 0:
       raise ValueError(f"warmup_episodes must be >= 0, got {self.warmup_episodes}")
 
