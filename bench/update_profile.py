@@ -8,8 +8,9 @@ rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`), and p
 
 1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10
    passes, the tensor traffic of one control-stage step (bytes of every non-view operator's inputs and outputs, a
-   deterministic, machine-independent proxy for a memory-bound step), the mean valid rows per state and the
-   `build_batch` time;
+   deterministic, machine-independent proxy for a memory-bound step), its matmul work (`FlopCounterMode`'s count,
+   forward and backward) and the rate it implies at the step's time (far below the card's peak: the step is not
+   compute-bound), the mean valid rows per state and the `build_batch` time;
 2. the top kernels (device time) of `--profile-steps` control-stage steps at the first and at the last precision
    and layout.
 
@@ -29,6 +30,7 @@ import warp as wp
 from torch.profiler import ProfilerActivity, profile
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
+from torch.utils.flop_counter import FlopCounterMode
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -97,13 +99,15 @@ class TensorTraffic(TorchDispatchMode):
     return out
 
 
-def step_traffic(ppo: BodyGenPPO, mb: Batch, stage: int, layout: str) -> float:
-  """MB of tensor traffic of one eager minibatch step on `mb` (all states in `stage`) with `layout` rows."""
+def step_census(ppo: BodyGenPPO, mb: Batch, stage: int, layout: str) -> tuple[float, float]:
+  """(MB of tensor traffic, GFLOP of matmul work) of one eager minibatch step on `mb` (all states in `stage`) with
+  `layout` rows."""
   use_layout(ppo, mb, layout)
-  traffic = TensorTraffic()
-  with traffic:
-    ppo._minibatch_step(mb, [(stage, 0, mb.stage.shape[0])])
-  return traffic.bytes / 1e6
+  traffic, flops = TensorTraffic(), FlopCounterMode(display=False)
+  for mode in (traffic, flops):  # one step each: nested, the two modes would see each other's work
+    with mode:
+      ppo._minibatch_step(mb, [(stage, 0, mb.stage.shape[0])])
+  return traffic.bytes / 1e6, flops.get_total_flops() / 1e9
 
 
 def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str) -> str:
@@ -166,8 +170,8 @@ def main() -> None:
   mean_rows = batch.valid_rows[batch.valid].sum(1).float().mean().item()
   print(
     "| task | worlds | device | matmul | rows | minibatch | ms/step topology | ms/step attribute | ms/step control |"
-    " update s/epoch at control rate | MB moved per control step | valid rows per state | build_batch s |"
-    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    " update s/epoch at control rate | MB moved per control step | GFLOP per control step | control TFLOP/s |"
+    " valid rows per state | build_batch s |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
   for matmul in args.matmul:
     for layout in args.rows:
@@ -176,8 +180,9 @@ def main() -> None:
           st: time_steps(ppo, mb, st, args.steps, args.warmup, layout) if mb is not None else math.nan
           for st, mb in minibatches.items()
         }
-        moved = "-" if minibatches[2] is None else f"{step_traffic(ppo, minibatches[2], 2, layout):,.0f}"
+        census = None if minibatches[2] is None else step_census(ppo, minibatches[2], 2, layout)
       cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
+      moved = "- | - | -" if census is None else f"{census[0]:,.0f} | {census[1]:.1f} | {census[1] / ms[2]:.2f}"
       print(
         f"| {args.task} | {args.num_worlds} | {name} | {matmul} | {layout} | {args.minibatch} | {cells} |"
         f" {ms[2] * steps_per_update / 1e3:.2f} | {moved} | {mean_rows:.1f} of {env.num_limbs} | {build_s:.3f} |",
