@@ -8,23 +8,41 @@ import warp as wp
 
 from gecode_warp.config import PPOConfig
 from gecode_warp.env import CoDesignEnv
+from gecode_warp.morphogene.genes import MorphogeneConfig
+from gecode_warp.morphogene.rae import MorphologyEncoder, RAEConfig
 from gecode_warp.ppo.bodygen import BodyGenPPO
+from gecode_warp.ppo.gecode import GeCodePPO
 
 wp.config.log_level = wp.LOG_WARNING
 
 
+def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
+  if algo == "bodygen":
+    return BodyGenPPO(env, cfg)
+  encoder = MorphologyEncoder(env.num_limbs, RAEConfig(), env.spec.name).to(env.device).eval().requires_grad_(False)
+  return GeCodePPO(env, cfg, encoder, MorphogeneConfig())
+
+
+@pytest.fixture
+def learner():
+  """`learner(algo, env, cfg)`: BodyGen's learner ("bodygen"), or GeCode's ("gecode") with an untrained encoder (the
+  update does not depend on its training) and the default Morphogene settings."""
+  return _learner
+
+
 @pytest.fixture
 def twin_learners():
-  """`make(**changes)` -> (env, reference, variant): two BodyGen learners on one fresh Crawler env of 8 worlds (batch
-  160, minibatch 32, 2 passes), the variant's `PPOConfig` with `changes`, both with the reference's networks."""
+  """`make(algo="bodygen", **changes)` -> (env, reference, variant): two learners (see `learner`) on one fresh
+  Crawler env of 8 worlds (batch 160, minibatch 32, 2 passes), the variant's `PPOConfig` with `changes`, both with
+  the reference's networks."""
 
-  def make(**changes):
+  def make(algo="bodygen", **changes):
     env = CoDesignEnv("crawler", 8, seed=0)
     env.reset()
     cfg = PPOConfig(batch=160, minibatch=32, passes=2)
     torch.manual_seed(0)
-    reference = BodyGenPPO(env, cfg)
-    variant = BodyGenPPO(env, dataclasses.replace(cfg, **changes))
+    reference = _learner(algo, env, cfg)
+    variant = _learner(algo, env, dataclasses.replace(cfg, **changes))
     for name in ("policy", "critic"):
       getattr(variant, name).load_state_dict(getattr(reference, name).state_dict())
     return env, reference, variant

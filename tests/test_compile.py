@@ -1,14 +1,17 @@
 """`PPOConfig.compile`: the update's policy and critic evaluations run inductor-compiled, with the eager numbers."""
 
+import pytest
 import torch
 from torch._dynamo.utils import counters
 
 
-def test_compiled_update_matches_eager(twin_learners, twin_update):
-  """One update of crawler (design and control minibatches, some mixed, rows packed) compiled against eager."""
+@pytest.mark.parametrize("algo", ["bodygen", "gecode"])
+def test_compiled_update_matches_eager(twin_learners, twin_update, algo):
+  """One update of crawler (design and control minibatches, some mixed, rows packed) compiled against eager; GeCode's
+  evaluations carry the AdaConcat conditions."""
   torch._dynamo.reset()
   counters.clear()
-  _, eager, compiled = twin_learners(compile=True, pack_rows=True)
+  _, eager, compiled = twin_learners(algo, compile=True, pack_rows=True)
   _, expected, result = twin_update(eager, compiled)
   assert counters["stats"]["unique_graphs"] >= 2  # both evaluations were captured, without falling back to eager
   assert not counters["graph_break"]

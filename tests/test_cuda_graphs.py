@@ -9,10 +9,6 @@ import torch
 
 from gecode_warp.config import PPOConfig
 from gecode_warp.env import CoDesignEnv, EnvActions
-from gecode_warp.morphogene.genes import MorphogeneConfig
-from gecode_warp.morphogene.rae import MorphologyEncoder, RAEConfig
-from gecode_warp.ppo.bodygen import BodyGenPPO
-from gecode_warp.ppo.gecode import GeCodePPO
 from gecode_warp.ppo.minibatch_graphs import WARMUP
 
 NORMS = ("obs_norm", "design_scale", "control_scale")
@@ -56,14 +52,6 @@ def test_graphed_env_step_matches_eager(task):
   assert graphed._step_graph is not None and eager._step_graph is None
 
 
-def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
-  """BodyGen's learner, or GeCode's with an untrained encoder (the update does not depend on its training)."""
-  if algo == "bodygen":
-    return BodyGenPPO(env, cfg)
-  encoder = MorphologyEncoder(env.num_limbs, RAEConfig(), env.spec.name).to(env.device).eval().requires_grad_(False)
-  return GeCodePPO(env, cfg, encoder, MorphogeneConfig())
-
-
 @cuda_only
 @pytest.mark.parametrize(
   ("algo", "pack_rows", "bf16", "compiled"),
@@ -75,7 +63,7 @@ def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
     ("bodygen", True, False, True),
   ],
 )
-def test_graphed_update_matches_eager(algo, pack_rows, bf16, compiled):
+def test_graphed_update_matches_eager(learner, algo, pack_rows, bf16, compiled):
   """Two updates with graphed minibatch steps (compiled networks in them with `compiled`) against eager ones."""
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
@@ -86,8 +74,8 @@ def test_graphed_update_matches_eager(algo, pack_rows, bf16, compiled):
     {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}
   )  # a last-bit atomics difference can flip a bf16 rounding
   torch.manual_seed(0)
-  graphed = _learner(algo, env, cfg)
-  eager = _learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False, compile=False))
+  graphed = learner(algo, env, cfg)
+  eager = learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False, compile=False))
   assert graphed.graphs is not None and eager.graphs is None
   for epoch in range(2):  # the second update replays graphs captured in the first
     graphed.collect()
