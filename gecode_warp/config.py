@@ -108,8 +108,9 @@ class GeCodeConfig:
   min_hits: int = _help("minimum hits per epoch to keep an anchor (H_min)", default=5)
   top_n: int = _help("returns averaged for the sampling distribution (N_top)", default=5)
   elimination_warmup: int | None = _help(
-    "finished episodes before anchors can be eliminated (default: one per parallel world over all ranks, since the"
-    " worlds' first episodes all start together; 0: from the first epoch)",
+    "finished episodes before anchors are judged, i.e. eliminated and their sampling probabilities set from their"
+    " returns (default: one per parallel world over all ranks, since the worlds' first episodes all start together;"
+    " 0: from the first epoch)",
     default=None,
   )
   gene2body: bool = _help("condition the design policy on the Morphogene", default=True)

@@ -122,7 +122,8 @@ class Trainer:
     if isinstance(p, GeCodePPO):
       state["gecode"] = {
         "gene_of_world": p.gene_of_world,
-        "bonus": p.bonus,
+        "gene_vector": p.gene_vector,
+        "hit": p.hit,
         "code": p.code,
         "generator": p.generator.get_state(),
       }
@@ -168,7 +169,7 @@ class Trainer:
     if isinstance(p, GeCodePPO):
       p.pool.load_state_dict(state["pool"])
       g = mine["gecode"]
-      for k in ("gene_of_world", "bonus", "code"):
+      for k in ("gene_of_world", "gene_vector", "hit", "code"):
         getattr(p, k).copy_(g[k])
       p.generator.set_state(g["generator"])
     torch.set_rng_state(mine["rng"]["torch"])

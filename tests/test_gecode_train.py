@@ -95,6 +95,29 @@ def test_ablation_flags_and_missing_encoder(encoder, tmp_path, monkeypatch):
     train_main(["--task", "cheetah", "--gecode.encoder", str(tmp_path / "nope.pt"), "--run-dir", str(tmp_path / "x")])
 
 
+def test_each_episode_keeps_the_gene_it_drew(encoder):
+  """An episode is conditioned on the Morphogene vector it drew for its whole length [13.3], though its anchor moves
+  meanwhile (here: by hand, as an epoch's update would); its hit is judged against that vector when it commits."""
+  from gecode_warp.config import PPOConfig
+  from gecode_warp.env import CoDesignEnv
+  from gecode_warp.morphogene.genes import MorphogeneConfig, proximity_hit
+  from gecode_warp.morphogene.rae import load_encoder
+  from gecode_warp.ppo.gecode import GeCodePPO
+
+  env = CoDesignEnv("cheetah", 6)
+  ppo = GeCodePPO(env, PPOConfig(batch=60, minibatch=32, passes=1), load_encoder(encoder), MorphogeneConfig())
+  env.reset()
+  drawn = ppo.current_gene().clone()
+  torch.testing.assert_close(drawn, ppo.pool.genes[ppo.gene_of_world], rtol=0, atol=0)
+  ppo.pool.genes.add_(1.0)
+  ppo.collect()  # 10 steps: every world commits its design at step 6, none ends its episode
+  assert not ppo.episodes["done"].any()
+  torch.testing.assert_close(ppo.store["gene"][:10], drawn.expand(10, -1, -1), rtol=0, atol=0)
+  torch.testing.assert_close(ppo.current_gene(), drawn, rtol=0, atol=0)
+  assert torch.equal(ppo.hit, proximity_hit(ppo.code, drawn, ppo.gene_cfg))
+  assert torch.equal(ppo.episodes["hit"][-1], ppo.hit)
+
+
 def test_gecode_rollout_and_gene_update_make_no_host_round_trip(encoder):
   from test_host_sync import HostSyncGuard
 

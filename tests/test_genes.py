@@ -4,13 +4,13 @@ import math
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from gecode_warp.morphogene.genes import (
   AdaConcat,
   MorphogeneConfig,
   MorphogenePool,
   adaconcat_diagnostics,
+  proximity_hit,
   proximity_reward,
 )
 
@@ -44,6 +44,7 @@ def test_proximity_reward_threshold():
   angle = [math.acos(0.41), math.acos(0.39), 0.0]
   codes = torch.tensor([[math.cos(a), math.sin(a)] for a in angle])
   assert proximity_reward(codes, genes, cfg).tolist() == [1000.0, 0.0, 1000.0]
+  assert proximity_hit(codes, genes, cfg).tolist() == [True, False, True]
 
 
 def test_update_beta_elimination_and_sampling():
@@ -55,8 +56,9 @@ def test_update_beta_elimination_and_sampling():
   gi = torch.tensor([0, 0, 1, 1, 1, 2, 0])  # the last one is a miss (cos 0 < 0.4)
   ret = torch.tensor([10.0, 4.0, 20.0, 2.0, 1.0, 50.0, 99.0])
   valid = torch.ones(7, dtype=torch.bool)
-  valid[5] = True
-  out = pool.update(gi, z, ret, valid)
+  hit = proximity_hit(z, genes[gi], cfg)
+  assert hit.tolist() == [True] * 6 + [False]
+  out = pool.update(gi, z, ret, hit, valid)
   assert out["hits"].tolist() == [2, 3, 1]
   # global best is gene 2's single hit (R 50); beta_0 = min(1, (50 - 10) / 50) = 0.8, beta_1 = (50 - 20) / 50 = 0.6
   torch.testing.assert_close(out["beta"], torch.tensor([0.8, 0.6, 0.0]))
@@ -75,32 +77,39 @@ def test_update_beta_elimination_and_sampling():
     torch.tensor([2, 0]),
     torch.tensor([[-1.0, 0.0], [0.0, -1.0]]),
     torch.tensor([1.0, 1.0]),
+    torch.tensor([True, False]),
     torch.ones(2, dtype=torch.bool),
   )
   assert out["hits"].tolist() == [0, 0, 0]
   assert pool.alive.sum().item() == 1 and pool.probs.sum().item() == 1.0
 
 
-def test_cosine_uses_each_episodes_own_gene():
+def test_hit_sets_are_the_episodes_own_hits():
+  """K_i holds the episodes judged hits against the gene that conditioned them, not against where the anchor is now:
+  an episode of anchor 1 whose code is orthogonal to it counts, one whose code equals it but missed does not."""
   cfg = MorphogeneConfig(num_genes=2, min_hits=1, top_n=1, warmup_episodes=0)
   pool = MorphogenePool(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), cfg)
-  out = pool.update(torch.tensor([1]), torch.tensor([[1.0, 0.0]]), torch.tensor([3.0]), torch.tensor([True]))
-  assert out["hits"].tolist() == [0, 0]
-  assert F.cosine_similarity(pool.genes[1:], torch.tensor([[0.0, 1.0]])).item() == 1.0
+  codes = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+  hit = torch.tensor([True, False])
+  out = pool.update(torch.tensor([1, 1]), codes, torch.tensor([3.0, 9.0]), hit, torch.ones(2, dtype=torch.bool))
+  assert out["hits"].tolist() == [0, 1] and out["q"].tolist() == [0.0, 3.0]
+  torch.testing.assert_close(pool.genes[1], torch.tensor([0.1, 0.9]))  # moved towards the hit's code
 
 
 def test_an_epoch_without_finished_episodes_changes_nothing():
   cfg = MorphogeneConfig(num_genes=3, warmup_episodes=0)
   pool = MorphogenePool(torch.eye(3)[:, :2] + 0.1, cfg)
   before = {k: v.clone() for k, v in pool.state_dict().items()}
-  pool.update(torch.zeros(4, dtype=torch.long), torch.ones(4, 2), torch.ones(4), torch.zeros(4, dtype=torch.bool))
+  none = torch.zeros(4, dtype=torch.bool)
+  pool.update(torch.zeros(4, dtype=torch.long), torch.ones(4, 2), torch.ones(4), ~none, none)
   for k, v in pool.state_dict().items():
     assert torch.equal(v, before[k])
 
 
-def test_no_anchor_is_eliminated_before_the_warmup_episodes():
-  """Five anchors, 10 finished episodes per epoch, 2 hits per anchor (< H_min 5): all kept while fewer than 25
-  episodes have finished, judged (all but the best-ranked eliminated) in the epoch that reaches 25."""
+def test_no_anchor_is_judged_before_the_warmup_episodes():
+  """Five anchors, 10 finished episodes per epoch, 2 hits per anchor (< H_min 5): all kept and sampled uniformly
+  (while their positions move) as long as fewer than 25 episodes have finished, judged (all but the best-ranked
+  eliminated, p on the survivor) in the epoch that reaches 25."""
   cfg = MorphogeneConfig(num_genes=5, min_hits=5, warmup_episodes=25)
   genes = torch.eye(5)
   pool = MorphogenePool(genes, cfg)
@@ -108,9 +117,11 @@ def test_no_anchor_is_eliminated_before_the_warmup_episodes():
   codes, valid = genes[gi], torch.ones(10, dtype=torch.bool)
   returns = torch.arange(10.0)
   for epoch in range(3):
-    out = pool.update(gi, codes, returns, valid)
+    out = pool.update(gi, codes + 0.1, returns, valid, valid)
     assert out["hits"].tolist() == [2] * 5 and pool.finished.item() == 10 * (epoch + 1)
     assert out["eliminated"].sum().item() == (4 if epoch == 2 else 0)
+    torch.testing.assert_close(pool.probs, torch.full((5,), 0.2) if epoch < 2 else torch.eye(5)[4])
+    assert not torch.allclose(pool.genes, genes)
   assert pool.alive.tolist() == [False, False, False, False, True]  # most hits tie; gene 4 has the best q (6.5)
   with pytest.raises(ValueError, match="warmup_episodes must be >= 0, got -1"):
     MorphogeneConfig(warmup_episodes=-1)

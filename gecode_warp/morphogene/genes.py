@@ -21,10 +21,12 @@ from ..config import _GENE_RULES, _POSITIVE, _check
 class MorphogeneConfig:
   """GeCode's co-design hyper-parameters [13.6].
 
-  `warmup_episodes`: finished episodes (cumulative) the pool must have seen before it eliminates anchors. The paper's
-  sequential samplers finish many episodes in every epoch; N parallel worlds start theirs together, so their first
-  epochs finish only a few, the shortest, episodes, whose hit counts would eliminate all anchors but one at once.
-  `GeCodePPO` resolves None to the number of parallel worlds; 0 judges from the first epoch (the paper's rule).
+  `warmup_episodes`: finished episodes (cumulative) the pool must have seen before it judges anchors, that is
+  eliminates them and sets their sampling distribution from their returns (until then p stays uniform over the
+  anchors, which still move). The paper's sequential samplers finish many episodes in every epoch; N parallel worlds
+  start theirs together, so their first epochs finish only a few, the shortest, episodes, whose hit counts would
+  eliminate all anchors but one at once, and whose returns would concentrate p on one anchor as surely. `GeCodePPO`
+  resolves None to the number of parallel worlds; 0 judges from the first epoch (the paper's rule).
   """
 
   num_genes: int = 5
@@ -79,10 +81,15 @@ def adaconcat_diagnostics(cond: torch.Tensor, gene: torch.Tensor, valid: torch.T
   return {"d_limb": d_limb, "d_mod": d_mod, "r_between": r_between}
 
 
+def proximity_hit(codes: torch.Tensor, genes: torch.Tensor, cfg: MorphogeneConfig) -> torch.Tensor:
+  """1[cos(z, G) >= tau_sim] per episode, whether its design lies in its Morphogene's local region: codes [K, g],
+  genes [K, g] -> [K] bool [13.4]."""
+  return F.cosine_similarity(codes, genes, dim=-1) >= cfg.tau_sim
+
+
 def proximity_reward(codes: torch.Tensor, genes: torch.Tensor, cfg: MorphogeneConfig) -> torch.Tensor:
   """lambda_hit * 1[cos(z, G) >= tau_sim] per episode: codes [K, g], genes [K, g] -> [K] [13.4]."""
-  hit = F.cosine_similarity(codes, genes, dim=-1) >= cfg.tau_sim
-  return cfg.lambda_hit * hit.to(codes.dtype)
+  return cfg.lambda_hit * proximity_hit(codes, genes, cfg).to(codes.dtype)
 
 
 class MorphogenePool(nn.Module):
@@ -114,7 +121,7 @@ class MorphogenePool(nn.Module):
     return int(self.probs.argmax())
 
   def update(
-    self, gene_index: torch.Tensor, codes: torch.Tensor, returns: torch.Tensor, valid: torch.Tensor
+    self, gene_index: torch.Tensor, codes: torch.Tensor, returns: torch.Tensor, hit: torch.Tensor, valid: torch.Tensor
   ) -> dict[str, torch.Tensor]:
     """One epoch's update from its finished episodes [13.5], in place.
 
@@ -122,14 +129,16 @@ class MorphogenePool(nn.Module):
       gene_index: [K] int64 anchor each episode was conditioned on.
       codes: [K, g] encoder codes of the episodes' final designs.
       returns: [K] task returns R (proximity bonus excluded).
+      hit: [K] bool, the episode's design was in its Morphogene's local region (`proximity_hit` against the gene
+        that conditioned the episode, which the anchor may have left since); the hit set K_i of anchor i is its
+        hits, those of eliminated anchors ignored.
       valid: [K] bool, the entries that are finished episodes of this epoch (none: nothing changes).
     Returns:
       device tensors: hits [N_G], eliminated [N_G] bool, beta [N_G], q [N_G].
     """
     cfg, genes = self.cfg, self.genes
     ng = cfg.num_genes
-    cos = F.cosine_similarity(codes, genes[gene_index], dim=-1)
-    hit = valid & (cos >= cfg.tau_sim) & self.alive[gene_index]
+    hit = valid & hit & self.alive[gene_index]
     member = hit[None, :] & (gene_index[None, :] == torch.arange(ng, device=genes.device)[:, None])  # [N_G, K]
     scores = torch.where(member, returns[None, :].float(), -math.inf)
     counts = member.sum(1)
@@ -153,11 +162,13 @@ class MorphogenePool(nn.Module):
     best = torch.where(self.alive & (counts == most), q, -math.inf).argmax()
     fallback = torch.zeros_like(keep).scatter_(0, best.reshape(1), True)
     keep = torch.where(keep.any(), keep, fallback)
-    # an epoch in which no episode finished carries no evidence, nor do those before `warmup_episodes`: keep the pool
+    # an epoch in which no episode finished carries no evidence, nor do those before `warmup_episodes`: the pool's
+    # survivors and sampling distribution stay
     self.finished += valid.sum()
-    keep = torch.where(valid.any() & (self.finished >= cfg.warmup_episodes), keep, self.alive)
+    judged = valid.any() & (self.finished >= cfg.warmup_episodes)
+    keep = torch.where(judged, keep, self.alive)
     eliminated = self.alive & ~keep
     logits = torch.where(keep, q / cfg.temperature, -math.inf)
-    self.probs.copy_(torch.where(valid.any(), torch.softmax(logits, 0), self.probs))
+    self.probs.copy_(torch.where(judged, torch.softmax(logits, 0), self.probs))
     self.alive.copy_(keep)
     return {"hits": counts, "eliminated": eliminated, "beta": torch.where(has, beta, 0.0), "q": q}

@@ -1,11 +1,13 @@
 """GeCode: Morphogene-driven co-design on top of BodyGen's PPO [13.3-13.5].
 
-Each episode draws one Morphogene index from the pool's sampling distribution when it starts
-and keeps it for the whole episode; the gene conditions the design and control stacks (and the
-critic) through AdaConcat. When a world commits its design, the frozen RAE encoder codes it and
-the proximity bonus lambda_hit * 1[cos(z, G) >= tau_sim] is added to the Monte-Carlo return of
-that episode's design states (not to control advantages). After every epoch the pool moves its
-anchors with the episodes that finished in it (hits, local/global best, adaptive beta,
+Each episode draws one Morphogene from the pool's sampling distribution when it starts and keeps
+it, index and vector, for the whole episode [13.3]: episodes run on across epochs here (the
+rollout horizon is far shorter than an episode), and the anchor they drew may move or be
+eliminated meanwhile. The gene conditions the design and control stacks (and the critic) through
+AdaConcat. When a world commits its design, the frozen RAE encoder codes it, the episode's hit is
+judged against its own gene, and the proximity bonus lambda_hit * hit is added to the Monte-Carlo
+return of that episode's design states (not to control advantages). After every epoch the pool
+moves its anchors with the episodes that finished in it (hits, local/global best, adaptive beta,
 elimination, softmax sampling). All of it runs on the device without host synchronisation.
 """
 
@@ -19,7 +21,7 @@ from .. import distributed
 from ..config import PPOConfig
 from ..env import CoDesignEnv
 from ..morphogene.data import morphology_vectors
-from ..morphogene.genes import MorphogeneConfig, MorphogenePool, adaconcat_diagnostics, proximity_reward
+from ..morphogene.genes import MorphogeneConfig, MorphogenePool, adaconcat_diagnostics, proximity_hit
 from ..morphogene.rae import MorphologyEncoder
 from ..policies import GeneConditioning
 from .bodygen import BodyGenPPO
@@ -64,15 +66,16 @@ class GeCodePPO(BodyGenPPO):
     initial = self.encode(env.space.random(genes.num_genes, self.generator))  # anchors from the latent space
     self.pool = MorphogenePool(initial, genes).to(dev)
     distributed.broadcast_state(self.pool)
-    self.gene_of_world = self.pool.sample(n, self.generator)
-    self.bonus = torch.zeros(n, device=dev)
-    self.code = torch.zeros(n, code_dim, device=dev)
+    self.gene_of_world = self.pool.sample(n, self.generator)  # [N] anchor index of each world's episode
+    self.gene_vector = self.pool.genes[self.gene_of_world]  # [N, g] its Morphogene, fixed for the episode
+    self.hit = torch.zeros(n, dtype=torch.bool, device=dev)  # [N] the committed design hit its gene
+    self.code = torch.zeros(n, code_dim, device=dev)  # [N, g] RAE code of each world's committed design
     self.episodes = {
       "gene": torch.zeros(H, n, dtype=torch.int64, device=dev),
       "code": torch.zeros(H, n, code_dim, device=dev),
       "return": torch.zeros(H, n, device=dev),
       "done": torch.zeros(H, n, dtype=torch.bool, device=dev),
-      "hit": torch.zeros(H, n, device=dev),
+      "hit": torch.zeros(H, n, dtype=torch.bool, device=dev),
     }
 
   def encode(self, state) -> torch.Tensor:
@@ -81,7 +84,7 @@ class GeCodePPO(BodyGenPPO):
     return self.encoder(vec, presence)
 
   def current_gene(self) -> torch.Tensor:
-    return self.pool.genes[self.gene_of_world]
+    return self.gene_vector
 
   def eval_gene(self, n: int) -> torch.Tensor:
     """Deterministic evaluation uses the anchor with the largest sampling probability."""
@@ -90,21 +93,21 @@ class GeCodePPO(BodyGenPPO):
   def after_step(self, t: int, info: dict) -> torch.Tensor:
     committed, done = info["design_committed"], info["episode_done"]
     code = self.encode(self.env.design)
-    gene = self.pool.genes[self.gene_of_world]
     self.code.copy_(torch.where(committed[:, None], code, self.code))
-    self.bonus.copy_(torch.where(committed, proximity_reward(code, gene, self.gene_cfg), self.bonus))
+    self.hit.copy_(torch.where(committed, proximity_hit(code, self.gene_vector, self.gene_cfg), self.hit))
     ep = self.episodes
     ep["gene"][t].copy_(self.gene_of_world)
     ep["code"][t].copy_(self.code)
     ep["return"][t].copy_(info["episode_return"])
     ep["done"][t].copy_(done)
-    ep["hit"][t].copy_(self.bonus / self.gene_cfg.lambda_hit)
-    target = info["episode_return"] + self.bonus
+    ep["hit"][t].copy_(self.hit)
+    target = info["episode_return"] + self.gene_cfg.lambda_hit * self.hit
     # new episodes of finished worlds draw their Morphogene now
     self.gene_of_world.copy_(
       torch.where(done, self.pool.sample(self.env.num_worlds, self.generator), self.gene_of_world)
     )
-    self.bonus.copy_(torch.where(done, 0.0, self.bonus))
+    self.gene_vector.copy_(torch.where(done[:, None], self.pool.genes[self.gene_of_world], self.gene_vector))
+    self.hit.copy_(self.hit & ~done)
     return target
 
   def adaconcat_diagnostics(self, max_robots: int = 16) -> dict[str, float]:
@@ -128,10 +131,10 @@ class GeCodePPO(BodyGenPPO):
     """The Morphogene update from this epoch's finished episodes; device scalars/tensors for logging."""
     ep = {k: distributed.gather_cat(v.flatten(0, 1)) for k, v in self.episodes.items()}  # every rank's episodes
     done = ep["done"]
-    hit_rate = (ep["hit"] * done).sum() / done.sum().clamp_min(1)
+    hit_rate = (ep["hit"] & done).sum() / done.sum().clamp_min(1)
     out = {"hit_rate": hit_rate}
     if self.update_genes:
-      stats = self.pool.update(ep["gene"], ep["code"], ep["return"], done)
+      stats = self.pool.update(ep["gene"], ep["code"], ep["return"], ep["hit"], done)
       out["eliminated"] = stats["eliminated"].sum().float()
     out["alive"] = self.pool.alive.sum().float()
     out["p_max"] = self.pool.probs.max()
