@@ -149,7 +149,11 @@ class TrainConfig:
   resume: str | None = _help("continue the run in this directory from its last checkpoint", default=None)
   eval: str | None = _help("evaluate this checkpoint deterministically instead of training", default=None)
   eval_episodes: int = _help("episodes per deterministic evaluation", default=64)
-  eval_every: int = _help("epochs between deterministic evaluations logged during training (0: never)", default=0)
+  eval_every: int = _help(
+    "epochs between deterministic evaluations logged during training (exec_R_eps; each runs --eval-episodes episodes"
+    " in a fresh env, seconds on a GPU; 0: never)",
+    default=100,
+  )
   ppo: PPOConfig = field(default_factory=PPOConfig)
   gecode: GeCodeConfig = field(default_factory=GeCodeConfig)
 
