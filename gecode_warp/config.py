@@ -127,6 +127,12 @@ class TrainConfig:
   """One co-design training run."""
 
   task: str = _help("task name (crawler, stepper, ..., walker-hard)", default="crawler")
+  paper_variant: bool = _help(
+    "the paper's version of the task where it disagrees with the code (spec section 11): Stepper's 0.04 s control"
+    " interval and ground-relative termination, the frozen torso offset of the planar tasks and Swimmer, Pusher's"
+    " box-centre cube point (default: the code's versions)",
+    default=False,
+  )
   algo: Literal["bodygen", "gecode"] = _help(
     "learning algorithm (gecode needs the task's RAE encoder, see --gecode.encoder)", default="gecode"
   )

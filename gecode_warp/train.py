@@ -29,6 +29,7 @@ from .morphogene.genes import MorphogeneConfig
 from .morphogene.rae import load_encoder
 from .ppo.bodygen import BodyGenPPO
 from .ppo.gecode import GeCodePPO
+from .tasks import get_task, paper_variant
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -94,8 +95,9 @@ class Trainer:
     self.rank = distributed.rank()
     torch.set_float32_matmul_precision(cfg.matmul)
     torch.manual_seed(cfg.seed)  # identical networks on every rank
+    self.spec = paper_variant(get_task(cfg.task)) if cfg.paper_variant else get_task(cfg.task)
     self.env = CoDesignEnv(
-      cfg.task, cfg.num_worlds, device=cfg.device, seed=cfg.seed + 1000 * self.rank, step_graph=cfg.step_graph
+      self.spec, cfg.num_worlds, device=cfg.device, seed=cfg.seed + 1000 * self.rank, step_graph=cfg.step_graph
     )
     self.ppo = make_learner(self.env, cfg)
     for net in (self.ppo.policy, self.ppo.critic):
@@ -278,7 +280,7 @@ class Trainer:
   # -------------------------------------------------------------------------------- evaluation
   def evaluate(self, episodes: int, top: int = 3) -> dict:
     """Deterministic episodes in a fresh env of `episodes` worlds: mean return and best designs."""
-    env = CoDesignEnv(self.cfg.task, episodes, device=self.env.device, seed=self.cfg.seed + 1)
+    env = CoDesignEnv(self.spec, episodes, device=self.env.device, seed=self.cfg.seed + 1)
     obs = env.reset()
     returns = torch.full((episodes,), float("nan"), device=env.device)
     designs = env.space.initial(episodes)

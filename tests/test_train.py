@@ -2,9 +2,11 @@
 
 import json
 
+import pytest
 import torch
 
-from gecode_warp.train import CHECKPOINT, main
+from gecode_warp.config import TrainConfig
+from gecode_warp.train import CHECKPOINT, Trainer, main
 
 ARGS = [
   "--algo",
@@ -77,3 +79,14 @@ def test_deterministic_evaluation_exports_designs(tmp_path, capsys):
   assert "deterministic evaluation over 3 episodes: mean return" in out
   xml = (run / "eval" / "best_0.xml").read_text()
   assert xml.startswith("<mujoco") and "<motor" in xml
+
+
+def test_paper_variant_trains_the_papers_task(tmp_path):
+  """--paper-variant runs the paper's version of the task (spec section 11), in training and in evaluation."""
+  base = {"algo": "bodygen", "num_worlds": 2, "run_dir": str(tmp_path)}
+  code = Trainer(TrainConfig(task="stepper", **base))
+  paper = Trainer(TrainConfig(task="stepper", paper_variant=True, **base))
+  assert code.env.spec.timestep * code.env.spec.frame_skip == pytest.approx(0.008)
+  assert paper.env.spec.timestep * paper.env.spec.frame_skip == pytest.approx(0.04)
+  assert paper.env.spec.height_reference == "ground"
+  assert paper.spec is paper.env.spec
