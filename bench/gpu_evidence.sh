@@ -78,6 +78,7 @@ case $mode in
       [ "$algo" = gecode ] && flags+=(--gecode.encoder "$enc")
       run "$algo" "$T" python3 -m gecode_warp.train "${flags[@]}" $G
     done
+    run codesign_table 60 python3 bench/codesign_table.py "$OUT/runs/bodygen" "$OUT/runs/gecode"
     for task in $RT; do rae "$task"; done ;;
   *) echo "unknown mode '$mode' (tests, min, full, update, core, compile, codesign)"; exit 2 ;;
 esac

@@ -1,6 +1,9 @@
 """A short CPU training run, its artefacts, exact resume and deterministic evaluation."""
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -8,6 +11,7 @@ import torch
 from gecode_warp.config import TrainConfig
 from gecode_warp.train import CHECKPOINT, Trainer, main
 
+ROOT = Path(__file__).resolve().parents[1]
 ARGS = [
   "--algo",
   "bodygen",
@@ -40,6 +44,14 @@ def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
   assert "epoch     4" in out and "steps/s" in out and "return" in out
   assert json.loads((straight / "config.json").read_text())["task"] == "cheetah"
   assert any(p.name.startswith("events.out.tfevents") for p in straight.iterdir())
+  table = subprocess.run(
+    [sys.executable, str(ROOT / "bench" / "codesign_table.py"), str(straight), "--at", "0.5"],
+    capture_output=True,
+    text=True,
+    check=True,
+  ).stdout
+  cells = [c.strip() for c in table.splitlines()[2].strip("|").split("|")]
+  assert cells[:4] + cells[6:8] == ["straight", "bodygen", "cheetah", "6", "4", "240"]  # read from the run's events
   state, final = params(straight / CHECKPOINT)
   assert state["epoch"] == 4 and state["interactions"] == 240
   # the same run stopped after 2 epochs and resumed gives the same networks

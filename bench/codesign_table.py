@@ -1,0 +1,76 @@
+"""Compare co-design runs (BodyGen vs GeCode, seeds, ablations) from their run directories: one table row each.
+
+Reads what `python -m gecode_warp.train` writes: `config.json`, the TensorBoard scalars (`episode/return`: mean task
+return of the episodes that ended in a logged epoch, proximity bonus excluded; `design/limbs`; `perf/steps_per_s`;
+`eval/return` when deterministic evaluation ran) and, for GeCode, `genes.jsonl` (live anchors). Steps/s is the mean
+over the logged epochs after the first (which loads kernels and captures graphs). Returns (nan where no episode had
+ended) are read at the first logged epoch at or after each fraction of the run in `--at`, and averaged over the last
+`--last` logged epochs that had any. The device column is what config.json names (`cuda:0`); name the card next to
+any figure you report.
+
+    python bench/codesign_table.py runs/bodygen runs/gecode --at 0.5 0.75
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+
+def scalars(run: Path) -> dict[str, list[tuple[int, float, float]]]:
+  """{tag: [(step = interactions, value, wall time)]} of a run's TensorBoard events."""
+  acc = EventAccumulator(str(run), size_guidance={"scalars": 0})
+  acc.Reload()
+  return {tag: [(e.step, e.value, e.wall_time) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def mean_last(series: list[tuple[int, float, float]], k: int) -> float:
+  values = [v for _, v, _ in series[-k:] if math.isfinite(v)]
+  return sum(values) / len(values) if values else math.nan
+
+
+def row(run: Path, at: list[float], last: int) -> str:
+  cfg = json.loads((run / "config.json").read_text())
+  per_epoch = math.ceil(cfg["ppo"]["batch"] / cfg["num_worlds"]) * cfg["num_worlds"]
+  tags = scalars(run)
+  rate = tags.get("perf/steps_per_s", [])  # logged every log step; returns only where episodes ended
+  if not rate:
+    raise SystemExit(f"{run}: no logged epoch in its TensorBoard events")
+  ret = tags.get("episode/return", [])
+  steps, wall = rate[-1][0], rate[-1][2] - rate[0][2]
+  cells = [run.name, cfg["algo"], cfg["task"], str(cfg["num_worlds"]), str(cfg["device"]), str(cfg["seed"])]
+  cells += [f"{steps // per_epoch}", f"{steps:,}", f"{wall:.0f}", f"{mean_last(rate[1:] or rate, len(rate)):,.0f}"]
+  for frac in at:
+    hit = next((v for s, v, _ in ret if s >= frac * steps), math.nan)
+    cells.append(f"{hit:.1f}")
+  cells += [f"{mean_last(ret, last):.1f}", f"{mean_last(tags.get('design/limbs', []), last):.1f}"]
+  cells.append(f"{tags['eval/return'][-1][1]:.1f}" if "eval/return" in tags else "-")
+  genes = run / "genes.jsonl"
+  cells.append(str(sum(json.loads(genes.read_text().splitlines()[-1])["alive"])) if genes.exists() else "-")
+  return "| " + " | ".join(cells) + " |"
+
+
+def main() -> None:
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("runs", nargs="+", type=Path, help="run directories")
+  parser.add_argument("--at", nargs="+", type=float, default=[0.5, 0.75], help="fractions of the run to read at")
+  parser.add_argument("--last", type=int, default=5, help="logged epochs averaged at the end")
+  args = parser.parse_args()
+  if not all(0 < f <= 1 for f in args.at):
+    parser.error(f"--at fractions must be in (0, 1], got {args.at}")
+  if args.last < 1:
+    parser.error(f"--last must be >= 1, got {args.last}")
+  head = ["run", "algo", "task", "worlds", "device", "seed", "epochs", "env steps", "wall s", "train steps/s"]
+  head += [f"return at {f:.0%}" for f in args.at]
+  head += [f"return, last {args.last}", f"limbs, last {args.last}", "eval return", "live anchors"]
+  print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+  for run in args.runs:
+    print(row(run, args.at, args.last), flush=True)
+
+
+if __name__ == "__main__":
+  main()
