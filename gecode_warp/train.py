@@ -276,6 +276,7 @@ class Trainer:
     }.items():
       if math.isfinite(v):
         w.add_scalar(k, v, self.interactions)
+    w.flush()  # a run stopped from outside (a time limit, ^C) keeps every logged epoch
 
   # -------------------------------------------------------------------------------- evaluation
   def evaluate(self, episodes: int, top: int = 3) -> dict:
