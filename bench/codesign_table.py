@@ -28,8 +28,9 @@ def scalars(run: Path) -> dict[str, list[tuple[int, float, float]]]:
   return {tag: [(e.step, e.value, e.wall_time) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
-def mean_last(series: list[tuple[int, float, float]], k: int) -> float:
-  values = [v for _, v, _ in series[-k:] if math.isfinite(v)]
+def mean(series: list[tuple[int, float, float]]) -> float:
+  """Mean of a scalar series' finite values (nan if none)."""
+  values = [v for _, v, _ in series if math.isfinite(v)]
   return sum(values) / len(values) if values else math.nan
 
 
@@ -43,11 +44,11 @@ def row(run: Path, at: list[float], last: int) -> str:
   ret = tags.get("episode/return", [])
   steps, wall = rate[-1][0], rate[-1][2] - rate[0][2]
   cells = [run.name, cfg["algo"], cfg["task"], str(cfg["num_worlds"]), str(cfg["device"]), str(cfg["seed"])]
-  cells += [f"{steps // per_epoch}", f"{steps:,}", f"{wall:.0f}", f"{mean_last(rate[1:] or rate, len(rate)):,.0f}"]
+  cells += [f"{steps // per_epoch}", f"{steps:,}", f"{wall:.0f}", f"{mean(rate[1:] or rate):,.0f}"]
   for frac in at:
     hit = next((v for s, v, _ in ret if s >= frac * steps), math.nan)
     cells.append(f"{hit:.1f}")
-  cells += [f"{mean_last(ret, last):.1f}", f"{mean_last(tags.get('design/limbs', []), last):.1f}"]
+  cells += [f"{mean(ret[-last:]):.1f}", f"{mean(tags.get('design/limbs', [])[-last:]):.1f}"]
   cells.append(f"{tags['eval/return'][-1][1]:.1f}" if "eval/return" in tags else "-")
   genes = run / "genes.jsonl"
   cells.append(str(sum(json.loads(genes.read_text().splitlines()[-1])["alive"])) if genes.exists() else "-")
@@ -64,6 +65,9 @@ def main() -> None:
     parser.error(f"--at fractions must be in (0, 1], got {args.at}")
   if args.last < 1:
     parser.error(f"--last must be >= 1, got {args.last}")
+  for run in args.runs:
+    if not (run / "config.json").is_file():
+      parser.error(f"{run} is not a run directory (no config.json)")
   head = ["run", "algo", "task", "worlds", "device", "seed", "epochs", "env steps", "wall s", "train steps/s"]
   head += [f"return at {f:.0%}" for f in args.at]
   head += [f"return, last {args.last}", f"limbs, last {args.last}", "eval return", "live anchors"]
