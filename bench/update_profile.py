@@ -9,8 +9,9 @@ rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`), and p
 1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10
    passes, the tensor traffic of one control-stage step (bytes of every non-view operator's inputs and outputs, a
    deterministic, machine-independent proxy for a memory-bound step), its matmul work (`FlopCounterMode`'s count,
-   forward and backward) and the rate it implies at the step's time (far below the card's peak: the step is not
-   compute-bound), the mean valid rows per state and the `build_batch` time;
+   forward and backward) and the rate it implies at the step's time (set against the card's peak, it tells a
+   compute-bound step from one bound by memory traffic or launches), the mean valid rows per state and the
+   `build_batch` time;
 2. the top kernels (device time) of `--profile-steps` control-stage steps at the first and at the last precision
    and layout.
 
