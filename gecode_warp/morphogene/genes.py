@@ -39,9 +39,7 @@ class MorphogeneConfig:
   warmup_episodes: int | None = None
 
   def __post_init__(self):
-    _check(self, **_GENE_RULES, temperature=_POSITIVE)
-    if self.warmup_episodes is not None and self.warmup_episodes < 0:
-      raise ValueError(f"warmup_episodes must be >= 0, got {self.warmup_episodes}")
+    _check(self, **_GENE_RULES, temperature=_POSITIVE, warmup_episodes=(lambda v: v is None or v >= 0, ">= 0"))
 
 
 class AdaConcat(nn.Module):
