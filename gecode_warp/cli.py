@@ -25,15 +25,18 @@ def _base_type(tp):
   return tp, None
 
 
-def _add_fields(parser: argparse.ArgumentParser, cls, prefix: str) -> None:
+def _add_fields(parser: argparse.ArgumentParser, cls, prefix: str, defaults: bool = True) -> None:
+  """One flag per (nested) field of `cls`; without `defaults`, a flag not given leaves no attribute."""
   hints = typing.get_type_hints(cls)
   for f in dataclasses.fields(cls):
     tp = hints[f.name]
     if dataclasses.is_dataclass(tp):
-      _add_fields(parser, tp, f"{prefix}{f.name}.")
+      _add_fields(parser, tp, f"{prefix}{f.name}.", defaults)
       continue
     base, choices = _base_type(tp)
     default = f.default if f.default is not dataclasses.MISSING else None
+    if not defaults:
+      default = argparse.SUPPRESS
     flag = "--" + (prefix + f.name).replace("_", "-")
     help_text = f"{f.metadata.get('help', '')} (default: {default})"
     if base is bool:
@@ -55,11 +58,21 @@ def _build(cls, values: dict[str, Any], prefix: str):
   return cls(**kwargs)
 
 
-def parse_config(cls, argv: list[str] | None = None, description: str | None = None):
-  """Parse `argv` into an instance of the dataclass `cls`; a value its config rejects (ValueError) is a usage error."""
+def parse_config(cls, argv: list[str] | None = None, description: str | None = None, finish=None):
+  """Parse `argv` into an instance of the dataclass `cls`; a value its config rejects (ValueError) is a usage error.
+
+  `finish(cfg, given)`, when passed, completes the parsed config (`given`: the set of dotted field names whose flags
+  appear in `argv`, e.g. {"task", "ppo.clip"}) and its result is returned; its ValueError or FileNotFoundError is a
+  usage error too.
+  """
   parser = argparse.ArgumentParser(description=description or cls.__doc__)
   _add_fields(parser, cls, "")
   try:
-    return _build(cls, vars(parser.parse_args(argv)), "")
-  except ValueError as e:
+    cfg = _build(cls, vars(parser.parse_args(argv)), "")
+    if finish is None:
+      return cfg
+    flags = argparse.ArgumentParser(add_help=False)
+    _add_fields(flags, cls, "", defaults=False)
+    return finish(cfg, set(vars(flags.parse_args(argv))))
+  except (ValueError, FileNotFoundError) as e:
     parser.error(str(e))

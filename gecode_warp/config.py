@@ -5,6 +5,7 @@ Defaults are BodyGen's recipe [12.1] and the paper's hyper-parameter table.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -39,10 +40,11 @@ def _optional(rule: _Rule) -> _Rule:
 
 
 def _check(cfg, **rules: _Rule) -> None:
-  """Raise ValueError naming the first field of `cfg` whose value breaks its rule (NaN breaks every rule)."""
+  """Raise ValueError naming the first field of `cfg` whose value breaks its rule (NaN and infinities break every
+  rule)."""
   for name, (test, wording) in rules.items():
     value = getattr(cfg, name)
-    if not test(value):
+    if not test(value) or (isinstance(value, float) and not math.isfinite(value)):
       raise ValueError(f"{type(cfg).__name__}.{name} must be {wording}, got {value!r}")
 
 
@@ -91,6 +93,8 @@ class PPOConfig:
       minibatch=_COUNT,
       batch=_COUNT,
     )
+    if self.minibatch > self.batch:
+      raise ValueError(f"PPOConfig.minibatch must be <= batch ({self.batch}), got {self.minibatch}")
 
 
 @dataclass(kw_only=True)

@@ -65,6 +65,19 @@ _EAGER_STEPS = 2
 """Steps run eagerly on CUDA before the step graph is captured (loading every kernel on the way)."""
 
 
+def simulation_device(device: str | torch.device) -> torch.device:
+  """`device` as a torch device Warp simulates on (cuda with its index); ValueError names a device that is not one."""
+  try:
+    dev = torch.device(device)
+  except RuntimeError:  # not a torch device string
+    dev = None
+  if dev is None or dev.type not in ("cpu", "cuda"):
+    raise ValueError(f"device must be cpu or cuda[:index] (the devices Warp simulates on), got {str(device)!r}")
+  if dev.type == "cuda" and not torch.cuda.is_available():
+    raise ValueError(f"device {str(device)!r}: torch.cuda.is_available() is False (torch {torch.__version__})")
+  return torch.device("cuda", torch.cuda.current_device()) if dev.type == "cuda" and dev.index is None else dev
+
+
 @dataclass
 class EnvObs:
   """Observation of N worlds (L = S rows in creation order; tensors on `env.device`).
@@ -142,9 +155,7 @@ class CoDesignEnv:
     self.spec = get_task(task) if isinstance(task, str) else task
     if step_graph and self.spec.lift_step is not None:
       raise ValueError(f"step_graph=True is not available for {self.spec.name}: its reset lift syncs with the host")
-    self.device = torch.device(device)
-    if self.device.type == "cuda" and self.device.index is None:
-      self.device = torch.device("cuda", torch.cuda.current_device())
+    self.device = simulation_device(device)
     self.space = DesignSpace(self.spec, self.device)
     self.sim = SupersetModel(self.space, num_worlds, nconmax=nconmax, njmax=njmax)
     self.num_worlds = num_worlds

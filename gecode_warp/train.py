@@ -23,7 +23,7 @@ import warp as wp
 from . import distributed
 from .cli import parse_config
 from .config import GeCodeConfig, PPOConfig, TrainConfig
-from .env import CoDesignEnv
+from .env import CoDesignEnv, simulation_device
 from .export import export_mjcf
 from .morphogene.genes import MorphogeneConfig
 from .morphogene.rae import load_encoder
@@ -32,11 +32,14 @@ from .ppo.gecode import GeCodePPO
 from .tasks import get_task, paper_variant
 
 CHECKPOINT = "checkpoint.pt"
+RESUME_FLAGS = ("interactions", "log_every", "checkpoint_every", "eval_every", "eval_episodes")
+"""The fields a resumed run takes from its command line (besides --device); the rest is its saved config."""
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
   """Fill the defaults: CUDA if available, else CPU with a small world count; GeCode's encoder path (checked)."""
   device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
+  simulation_device(device)  # ValueError names a device the env cannot run on
   worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if device.startswith("cuda") else 16)
   gecode = cfg.gecode
   if cfg.algo == "gecode":
@@ -151,12 +154,19 @@ class Trainer:
       state["pool"] = p.pool.state_dict()
     return state
 
+  def load_weights(self, state: dict) -> None:
+    """What acting needs from a checkpoint: networks, normalisers and GeCode's Morphogene pool."""
+    p = self.ppo
+    for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale"):
+      getattr(p, name).load_state_dict(state[name])
+    if isinstance(p, GeCodePPO):
+      p.pool.load_state_dict(state["pool"])
+
   def load_state_dict(self, state: dict) -> None:
     p = self.ppo
     if len(state["ranks"]) != distributed.world_size():
       raise ValueError(f"checkpoint of {len(state['ranks'])} ranks, this run has {distributed.world_size()}")
-    for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale"):
-      getattr(p, name).load_state_dict(state[name])
+    self.load_weights(state)
     p.load_optimizers(state["policy_opt"], state["value_opt"])
     mine = state["ranks"][self.rank]
     dev = self.env.device
@@ -169,13 +179,12 @@ class Trainer:
     for k in ("filled", "ready", "target", "slot"):
       getattr(p.design, k).copy_(buf[k])
     if isinstance(p, GeCodePPO):
-      p.pool.load_state_dict(state["pool"])
       g = mine["gecode"]
       for k in ("gene_of_world", "gene_vector", "hit", "code"):
         getattr(p, k).copy_(g[k])
       p.generator.set_state(g["generator"])
     torch.set_rng_state(mine["rng"]["torch"])
-    if "cuda" in mine["rng"]:
+    if "cuda" in mine["rng"] and dev.type == "cuda":  # a CUDA run resumed on the CPU has no CUDA stream to restore
       torch.cuda.set_rng_state(mine["rng"]["cuda"], dev)
     self.epoch, self.interactions = state["epoch"], state["interactions"]
 
@@ -314,21 +323,54 @@ def _saved_config(state: dict, **changes) -> TrainConfig:
   return dataclasses.replace(TrainConfig(**saved, **nested), **changes)
 
 
-def main(argv: list[str] | None = None) -> None:
-  cfg = parse_config(TrainConfig, argv, description=__doc__)
+def _flags(names) -> str:
+  return ", ".join("--" + n.replace("_", "-") for n in sorted(names))
+
+
+def _load_checkpoint(path: Path) -> dict:
+  if not path.is_file():
+    raise FileNotFoundError(f"no checkpoint at {path}")
+  return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None]:
+  """The run's resolved config and the checkpoint it resumes or evaluates (None for a new run).
+
+  A resumed run keeps its saved config but for `RESUME_FLAGS` and --device given with --resume, and writes to the
+  directory it was resumed from; an evaluation uses the saved config with --eval-episodes worlds, on --device (default:
+  cuda if available). Any other flag given with --resume or --eval is an error, not silently ignored.
+  """
   cfg = dataclasses.replace(cfg, device=distributed.setup(cfg.device))  # torchrun: join the process group
-  wp.config.log_level = wp.LOG_WARNING  # no per-module load lines of Warp's compiler
+  if cfg.resume and cfg.eval:
+    raise ValueError(f"--resume {cfg.resume} and --eval {cfg.eval} exclude each other")
   if cfg.resume:
-    state = torch.load(Path(cfg.resume) / CHECKPOINT, map_location="cpu", weights_only=False)
-    trainer = Trainer(_saved_config(state, resume=cfg.resume))
-    trainer.load_state_dict(state)
-    trainer.train()
+    state = _load_checkpoint(Path(cfg.resume) / CHECKPOINT)
+    free = set(RESUME_FLAGS)
+    changes = {k: getattr(cfg, k) for k in free & given} | {"run_dir": cfg.resume, "resume": cfg.resume}
+    changes["device"] = cfg.device or state["config"]["device"]
   elif cfg.eval:
-    state = torch.load(cfg.eval, map_location="cpu", weights_only=False)
-    trainer = Trainer(_saved_config(state, device=cfg.device or state["config"]["device"]))
-    p = trainer.ppo
-    for name in ("policy", "critic", "obs_norm", "design_scale", "control_scale"):
-      getattr(p, name).load_state_dict(state[name])
+    state = _load_checkpoint(Path(cfg.eval))
+    free = {"eval_episodes"}
+    changes = {"eval": cfg.eval, "eval_episodes": cfg.eval_episodes, "num_worlds": cfg.eval_episodes, "resume": None}
+    changes["device"] = cfg.device
+  else:
+    return resolve(cfg), None
+  fixed = given - free - {"resume", "eval", "device"}
+  if fixed:
+    mode = "--resume" if cfg.resume else "--eval"
+    raise ValueError(
+      f"{mode} runs the checkpoint's saved config: with it only {_flags(free | {'device'})} may be given, not "
+      f"{_flags(fixed)}"
+    )
+  return resolve(_saved_config(state, **changes)), state
+
+
+def main(argv: list[str] | None = None) -> None:
+  wp.config.log_level = wp.LOG_WARNING  # no per-module load lines of Warp's compiler
+  cfg, state = parse_config(TrainConfig, argv, description=__doc__, finish=_finish)
+  trainer = Trainer(cfg)
+  if cfg.eval:
+    trainer.load_weights(state)
     result = trainer.evaluate(cfg.eval_episodes)
     out = Path(cfg.eval).parent / "eval"
     out.mkdir(exist_ok=True)
@@ -336,8 +378,10 @@ def main(argv: list[str] | None = None) -> None:
       (out / f"best_{rank}.xml").write_text(xml)
       print(f"design {rank}: return {ret:.2f} -> {out / f'best_{rank}.xml'}")
     print(f"deterministic evaluation over {cfg.eval_episodes} episodes: mean return {result['mean_return']:.2f}")
-  else:
-    Trainer(cfg).train()
+    return
+  if state is not None:
+    trainer.load_state_dict(state)
+  trainer.train()
 
 
 if __name__ == "__main__":

@@ -5,8 +5,10 @@ import json
 import pytest
 import torch
 
+from gecode_warp.cli import parse_config
+from gecode_warp.config import TrainConfig
 from gecode_warp.rae import main as rae_main
-from gecode_warp.train import CHECKPOINT
+from gecode_warp.train import CHECKPOINT, Trainer, _finish
 from gecode_warp.train import main as train_main
 
 
@@ -73,26 +75,34 @@ def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
   assert set(diag) == {"d_limb", "d_mod", "r_between"} and 0.0 <= diag["r_between"] <= 1.0
   final = torch.load(straight / CHECKPOINT, weights_only=False)
   train_main(args(encoder, split, 180))
-  state = torch.load(split / CHECKPOINT, weights_only=False)
-  state["config"]["interactions"] = 360
-  torch.save(state, split / CHECKPOINT)
-  train_main(["--resume", str(split)])
+  train_main(["--resume", str(split), "--interactions", "360"])  # the same run, extended
   resumed = torch.load(split / CHECKPOINT, weights_only=False)
   for k, v in final["policy"].items():
     torch.testing.assert_close(resumed["policy"][k], v, rtol=0, atol=0)
   torch.testing.assert_close(resumed["pool"]["genes"], final["pool"]["genes"], rtol=0, atol=0)
+  # evaluation acts with the trained anchors: the saved pool's most probable one
+  cfg, state = parse_config(TrainConfig, ["--eval", str(straight / CHECKPOINT), "--eval-episodes", "2"], finish=_finish)
+  assert cfg.num_worlds == 2 and cfg.algo == "gecode"
+  trainer = Trainer(cfg)
+  trainer.load_weights(state)
+  torch.testing.assert_close(trainer.ppo.pool.genes, final["pool"]["genes"], rtol=0, atol=0)
+  best = final["pool"]["genes"][final["pool"]["probs"].argmax()]
+  torch.testing.assert_close(trainer.ppo.eval_gene(2), best.expand(2, -1), rtol=0, atol=0)
 
 
-def test_ablation_flags_and_missing_encoder(encoder, tmp_path, monkeypatch):
+def test_ablation_flags_and_missing_encoder(encoder, tmp_path, monkeypatch, capsys):
   run = tmp_path / "abl"
   train_main(args(encoder, run, 60) + ["--no-gecode.gene2body", "--gecode.direct-concat", "--no-gecode.gene-update"])
   state = torch.load(run / CHECKPOINT, weights_only=False)
   assert not any(k.startswith("ada.0") or k.startswith("ada.1") for k in state["policy"])
   monkeypatch.chdir(tmp_path)  # GeCode is the default algorithm; its default encoder path does not exist here
-  with pytest.raises(FileNotFoundError, match="runs/rae/cheetah/encoder.pt is not a file"):
-    train_main(["--task", "cheetah", "--num-worlds", "4", "--run-dir", str(tmp_path / "x")])
-  with pytest.raises(FileNotFoundError, match="nope.pt is not a file"):
-    train_main(["--task", "cheetah", "--gecode.encoder", str(tmp_path / "nope.pt"), "--run-dir", str(tmp_path / "x")])
+  for argv, message in [
+    (["--num-worlds", "4"], "runs/rae/cheetah/encoder.pt is not a file"),
+    (["--gecode.encoder", str(tmp_path / "nope.pt")], "nope.pt is not a file"),
+  ]:
+    with pytest.raises(SystemExit) as exit_info:
+      train_main(["--task", "cheetah", "--run-dir", str(tmp_path / "x"), *argv])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_each_episode_keeps_the_gene_it_drew(encoder):

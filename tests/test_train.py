@@ -1,6 +1,7 @@
 """A short CPU training run, its artefacts, exact resume and deterministic evaluation."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -54,15 +55,56 @@ def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
   assert cells[:4] + cells[6:8] == ["straight", "bodygen", "cheetah", "6", "4", "240"]  # read from the run's events
   state, final = params(straight / CHECKPOINT)
   assert state["epoch"] == 4 and state["interactions"] == 240
-  # the same run stopped after 2 epochs and resumed gives the same networks
+  # the same run stopped after 2 epochs, moved, and resumed with a later end gives the same networks
   main(ARGS + ["--interactions", "120", "--run-dir", str(split)])
-  state, _ = params(split / CHECKPOINT)
-  state["config"]["interactions"] = 240  # extend the run's target and continue
-  torch.save(state, split / CHECKPOINT)
-  main(["--resume", str(split)])
-  state, resumed = params(split / CHECKPOINT)
-  assert state["epoch"] == 4
+  moved = tmp_path / "moved"
+  shutil.copytree(split, moved)
+  main(["--resume", str(moved), "--interactions", "240"])
+  state, resumed = params(moved / CHECKPOINT)
+  assert state["epoch"] == 4 and state["config"]["run_dir"] == str(moved)
   torch.testing.assert_close(resumed, final, rtol=0, atol=0)
+  assert params(split / CHECKPOINT)[0]["epoch"] == 2  # the run it was copied from is untouched
+  assert json.loads((moved / "config.json").read_text())["interactions"] == 240
+
+
+@pytest.mark.parametrize(
+  ("argv", "message"),
+  [
+    (["--device", "foo"], "device must be cpu or cuda[:index] (the devices Warp simulates on), got 'foo'"),
+    (["--device", "meta"], "got 'meta'"),
+    (["--resume", "nowhere"], "no checkpoint at nowhere/checkpoint.pt"),
+    (["--eval", "nowhere.pt", "--resume", "nowhere"], "--resume nowhere and --eval nowhere.pt exclude each other"),
+  ],
+)
+def test_bad_runs_are_usage_errors(capsys, argv, message):
+  with pytest.raises(SystemExit) as exit_info:
+    main(ARGS + argv)
+  assert exit_info.value.code == 2
+  assert message in capsys.readouterr().err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
+def test_cuda_without_a_gpu_is_a_usage_error(capsys):
+  with pytest.raises(SystemExit):
+    main(ARGS + ["--device", "cuda"])
+  assert "device 'cuda': torch.cuda.is_available() is False" in capsys.readouterr().err
+
+
+def test_resume_and_eval_refuse_flags_they_would_ignore(tmp_path, capsys):
+  run = tmp_path / "run"
+  main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "0"])
+  capsys.readouterr()
+  free = "--checkpoint-every, --device, --eval-episodes, --eval-every, --interactions, --log-every"
+  for argv, message in [
+    (
+      ["--resume", str(run), "--task", "walker-hard", "--ppo.clip", "0.1"],
+      f"only {free} may be given, not --ppo.clip, --task",
+    ),
+    (["--eval", str(run / CHECKPOINT), "--seed", "4"], "only --device, --eval-episodes may be given, not --seed"),
+  ]:
+    with pytest.raises(SystemExit) as exit_info:
+      main(argv)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_deterministic_evaluation_exports_designs(tmp_path, capsys):

@@ -86,11 +86,6 @@ class BodyGenPPO:
     self._capacity: int | None = None  # packed rows per minibatch step (`cfg.pack_rows`), set by each update
     n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
     self.horizon = max(1, math.ceil(cfg.batch / n))
-    if cfg.minibatch > self.horizon * n:
-      raise ValueError(
-        f"minibatch {cfg.minibatch} is larger than the batch of {self.horizon * n} transitions "
-        f"({n} worlds x horizon {self.horizon}): no update would run"
-      )
     H = self.horizon
     f32, i64, b = torch.float32, torch.int64, torch.bool
 
