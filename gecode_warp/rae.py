@@ -22,6 +22,7 @@ import torch
 from .cli import parse_config
 from .config import _COUNT, _TASK, _check, _help
 from .design import DesignSpace
+from .env import simulation_device
 from .morphogene.data import MorphologyDataset
 from .morphogene.rae import RAEConfig, evaluate_rae, save_encoder, train_rae
 
@@ -54,8 +55,12 @@ def _write_json(path: Path, value: dict) -> None:
 
 def main(argv: list[str] | None = None) -> dict:
   """Run the CLI on `argv`; returns the metrics written to `metrics.json`."""
-  run = parse_config(RAERunConfig, argv, description=__doc__)
-  device = torch.device(run.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+  run, device = parse_config(
+    RAERunConfig,
+    argv,
+    description=__doc__,
+    finish=lambda run, _: (run, simulation_device(run.device or ("cuda" if torch.cuda.is_available() else "cpu"))),
+  )
   out = Path(run.out or f"runs/rae/{run.task}")
   cfg = RAEConfig(**{f.name: getattr(run, f.name) for f in dataclasses.fields(RAEConfig)})
   torch.manual_seed(run.seed)

@@ -206,3 +206,10 @@ def test_cli_end_to_end(tmp_path, capsys):
   assert 0.0 <= metrics["eval"]["topology_1nn"] <= 1.0
   encoder = load_encoder(out / "encoder.pt")
   assert encoder.task == "glider-regular" and not encoder.config.use_tree_loss
+
+
+def test_cli_rejects_a_device_warp_cannot_run_on(capsys):
+  with pytest.raises(SystemExit) as exit_info:
+    rae_cli.main(["--task", "cheetah", "--device", "meta"])
+  assert exit_info.value.code == 2
+  assert "device must be cpu or cuda[:index] (the devices Warp simulates on), got 'meta'" in capsys.readouterr().err
