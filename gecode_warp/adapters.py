@@ -9,7 +9,8 @@
 
 Flat rsl_rl action layout: `[N, L * 7]`, read as `[N, L, 7]` with, per limb row (creation order),
 column 0 the motor command, columns 1-5 the attribute deltas and column 6 the topology class as a
-float (rounded and clamped to {0 no-op, 1 add a child, 2 remove}). `flat_to_env_actions` and
+float, rounded to the nearest class (halves to even) and clamped to {0 no-op, 1 add a child, 2 remove}
+as a Gaussian policy's continuous actions are clipped to their range; NaN is a no-op. `flat_to_env_actions` and
 `env_actions_to_flat` convert between this layout and `EnvActions`.
 
     env = CoDesignEnv("cheetah", num_worlds=4096, device="cuda")
@@ -52,14 +53,16 @@ def flat_to_env_actions(actions: torch.Tensor, num_limbs: int) -> EnvActions:
     num_limbs: L.
 
   Returns:
-    `EnvActions` with topology [N, L] int64 (round, clamp to [0, 2]), attributes [N, L, 5] float32
-    and control [N, L] float32, on `actions.device`.
+    `EnvActions` with topology [N, L] int64 (round, clamp to [0, 2], NaN to 0), attributes [N, L, 5]
+    float32 and control [N, L] float32, on `actions.device`.
   """
+  if not isinstance(actions, torch.Tensor):
+    raise TypeError(f"actions must be a torch.Tensor, got {type(actions).__name__}")
   if actions.ndim != 2 or actions.shape[1] != num_limbs * ACTION_COLUMNS:
     raise ValueError(f"actions must have shape [N, {num_limbs * ACTION_COLUMNS}], got {list(actions.shape)}")
   a = actions.to(torch.float32).reshape(actions.shape[0], num_limbs, ACTION_COLUMNS)
   return EnvActions(
-    topology=a[..., 6].round().clamp(0, NUM_TOPOLOGY_CLASSES - 1).to(torch.int64),
+    topology=a[..., 6].nan_to_num(0.0).round().clamp(0, NUM_TOPOLOGY_CLASSES - 1).to(torch.int64),
     attributes=a[..., 1:6].contiguous(),
     control=a[..., 0].contiguous(),
   )
@@ -155,19 +158,14 @@ class GymVectorEnv(gym.vector.VectorEnv):
     """One transition of every world (each in its own stage), with same-step autoreset.
 
     Args:
-      actions: dict with "topology" [N, L] int, "attributes" [N, L, 5] float, "control" [N, L] float.
+      actions: dict with exactly "topology" [N, L] integers in {0, 1, 2}, "attributes" [N, L, 5] and "control"
+        [N, L] finite reals (checked here, on the host; ValueError names what breaks the action space).
 
     Returns:
       obs: dict of numpy arrays [N, ...]; rewards [N] float64; terminations [N] bool;
       truncations [N] bool; infos (see the class docstring).
     """
-    dev = self.env.device
-    env_actions = EnvActions(
-      topology=torch.as_tensor(np.asarray(actions["topology"], dtype=np.int64), device=dev),
-      attributes=torch.as_tensor(np.asarray(actions["attributes"], dtype=np.float32), device=dev),
-      control=torch.as_tensor(np.asarray(actions["control"], dtype=np.float32), device=dev),
-    )
-    obs, reward, terminated, truncated, info = self.env.step(env_actions)
+    obs, reward, terminated, truncated, info = self.env.step(self._env_actions(actions))
     observations = self._observations(obs)
     rewards = _to_numpy(reward).astype(np.float64)
     terminations, truncations = _to_numpy(terminated), _to_numpy(truncated)
@@ -190,6 +188,25 @@ class GymVectorEnv(gym.vector.VectorEnv):
       }
       infos["_final_info"] = done.copy()
     return observations, rewards, terminations, truncations, infos
+
+  def _env_actions(self, actions: dict[str, np.ndarray]) -> EnvActions:
+    """Host-checked numpy actions -> `EnvActions` on the env's device."""
+    if not isinstance(actions, dict) or set(actions) != {"topology", "attributes", "control"}:
+      keys = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
+      raise ValueError(f"actions must be a dict of topology, attributes and control, got {keys}")
+    arrays = {k: np.asarray(v) for k, v in actions.items()}
+    topology = arrays["topology"]
+    if topology.dtype.kind not in "iuf" or not np.isin(topology, range(NUM_TOPOLOGY_CLASSES)).all():
+      raise ValueError(f"actions['topology'] must hold the classes 0, 1, 2, got {np.unique(topology)[:8]}")
+    for key in ("attributes", "control"):
+      if arrays[key].dtype.kind not in "iuf" or not np.isfinite(arrays[key]).all():
+        raise ValueError(f"actions[{key!r}] must be finite reals, got {arrays[key].dtype} with non-finite values")
+    dev = self.env.device
+    return EnvActions(
+      topology=torch.as_tensor(topology.astype(np.int64), device=dev),
+      attributes=torch.as_tensor(arrays["attributes"].astype(np.float32), device=dev),
+      control=torch.as_tensor(arrays["control"].astype(np.float32), device=dev),
+    )
 
   @staticmethod
   def _observations(obs: EnvObs) -> dict[str, np.ndarray]:
@@ -258,12 +275,12 @@ class RslRlVecEnv:
     """One transition of every world (same-step autoreset of finished worlds).
 
     Args:
-      actions: [N, L * 7] float, the flat layout of the module docstring.
+      actions: [N, L * 7] float on the env's device, the flat layout of the module docstring.
 
     Returns:
       obs [N, L * D] float32, rewards [N] float32, dones [N] int64, extras (see the class docstring).
     """
-    env_actions = flat_to_env_actions(actions.to(self.device), self.num_limbs)
+    env_actions = flat_to_env_actions(actions, self.num_limbs)
     obs, reward, terminated, truncated, info = self.env.step(env_actions)
     self._pack(obs)
     self.episode_length_buf.copy_(self.env.episode_length)

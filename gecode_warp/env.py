@@ -33,6 +33,7 @@ runs eagerly around the physics graph.
 
 from __future__ import annotations
 
+import operator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -65,6 +66,14 @@ _EAGER_STEPS = 2
 """Steps run eagerly on CUDA before the step graph is captured (loading every kernel on the way)."""
 
 
+def _integer(name: str, value) -> int:
+  """`value` as a Python int (ints, numpy integers, 0-dim integer tensors); TypeError names anything else."""
+  try:
+    return operator.index(value)
+  except TypeError:
+    raise TypeError(f"{name} must be an integer, got {value!r}") from None
+
+
 def simulation_device(device: str | torch.device) -> torch.device:
   """`device` as a torch device Warp simulates on (cuda with its index); ValueError names a device that is not one."""
   try:
@@ -75,7 +84,9 @@ def simulation_device(device: str | torch.device) -> torch.device:
     raise ValueError(f"device must be cpu or cuda[:index] (the devices Warp simulates on), got {str(device)!r}")
   if dev.type == "cuda" and not torch.cuda.is_available():
     raise ValueError(f"device {str(device)!r}: torch.cuda.is_available() is False (torch {torch.__version__})")
-  return torch.device("cuda", torch.cuda.current_device()) if dev.type == "cuda" and dev.index is None else dev
+  if dev.type == "cpu":
+    return torch.device("cpu")  # "cpu:0" is the same device, and tensors made on it say "cpu"
+  return torch.device("cuda", torch.cuda.current_device()) if dev.index is None else dev
 
 
 @dataclass
@@ -116,9 +127,13 @@ class EnvActions:
   """Per-limb actions of N worlds, rows in creation order; each world uses its stage's part.
 
   Attributes:
-    topology: [N, L] integer class (0 no-op, 1 add a child, 2 remove).
-    attributes: [N, L, 5] float attribute deltas.
-    control: [N, L] float motor commands (clipped to [-1, 1]; the root's row is ignored).
+    topology: [N, L] integer class (1 add a child, 2 remove; 0, and any other value, is a no-op).
+    attributes: [N, L, 5] real floating attribute deltas.
+    control: [N, L] real floating motor commands (clipped to [-1, 1]; the root's row is ignored).
+
+  Values are not checked on the host (that would synchronise every step): a non-finite motor command ends its
+  world's episode like a non-finite state (terminated, reward 0), and non-finite attribute deltas give a non-finite
+  body, whose first control step does the same. Autograd history is dropped (the env only reads the values).
   """
 
   topology: torch.Tensor
@@ -152,7 +167,10 @@ class CoDesignEnv:
     nconmax: int | None = None,
     njmax: int | None = None,
   ):
+    if not isinstance(task, str | TaskSpec):
+      raise TypeError(f"task must be a task name or a TaskSpec, got {type(task).__name__}")
     self.spec = get_task(task) if isinstance(task, str) else task
+    num_worlds, seed = _integer("num_worlds", num_worlds), _integer("seed", seed)
     if step_graph and self.spec.lift_step is not None:
       raise ValueError(f"step_graph=True is not available for {self.spec.name}: its reset lift syncs with the host")
     self.device = simulation_device(device)
@@ -304,7 +322,8 @@ class CoDesignEnv:
     Returns:
       obs: `EnvObs` after the step (auto-reset worlds show their new episode's first observation).
       reward: [N] float32 (0 for design steps).
-      terminated: [N] bool, the episode ended by the task's termination rule or a non-finite state.
+      terminated: [N] bool, the episode ended by the task's termination rule, a non-finite state or a non-finite
+        reward (see `EnvActions`).
       truncated: [N] bool, the 1000th control step completed.
       info: dict with "episode_done" [N] bool, "episode_return" [N] float32 and "episode_length"
         [N] int64 (valid where episode_done), "final_obs" (`EnvObs` of every world before the
@@ -315,6 +334,7 @@ class CoDesignEnv:
         also prints a warning).
     """
     self._check_actions(actions)
+    actions = EnvActions(actions.topology.detach(), actions.attributes.detach(), actions.control.detach())
     with self._on_stream():
       if not self._step_graph_on:
         return self._step(actions)
@@ -449,21 +469,29 @@ class CoDesignEnv:
       **{f"model.{f}": self.sim.view(f) for f in DESIGN_FIELDS + DERIVED_FIELDS},
     }
 
-  def state_dict(self) -> dict[str, torch.Tensor]:
+  def state_dict(self) -> dict[str, torch.Tensor | str]:
     """Everything a resumed run needs to continue this env exactly (copies)."""
     out = {k: v.clone() for k, v in self._state_tensors().items()}
     out["generator"] = self._generator.get_state()
+    out["task"] = repr(self.spec)
     return out
 
-  def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-    """Restore `state_dict()`, the per-world model rows included; observations are recomputed."""
+  def load_state_dict(self, state: dict[str, torch.Tensor | str]) -> None:
+    """Restore `state_dict()` of an env of the same task spec and world count, the per-world model rows included;
+    observations are recomputed. Everything is checked before anything is copied."""
     targets = self._state_tensors()
-    missing = sorted(set(targets) - set(state))
-    if missing:
-      raise KeyError(f"env state lacks {missing}")
+    keys = set(targets) | {"generator", "task"}
+    if set(state) != keys:
+      raise KeyError(f"env state lacks {sorted(keys - set(state))} and has extra {sorted(set(state) - keys)}")
+    if state["task"] != repr(self.spec):
+      raise ValueError(f"env state is not of this env's task spec ({self.spec.name!r}): another task or variant")
     for k, t in targets.items():
-      if state[k].shape != t.shape:
-        raise ValueError(f"env state {k!r} has shape {list(state[k].shape)}, this env needs {list(t.shape)}")
+      if state[k].shape != t.shape or state[k].dtype != t.dtype:
+        raise ValueError(
+          f"env state {k!r} is {state[k].dtype} {list(state[k].shape)}, this env needs {t.dtype} {list(t.shape)}"
+        )
+    generator = torch.Generator(device=self.device)
+    generator.set_state(state["generator"])  # raises on a state of another generator kind
     with self._on_stream():
       for k, t in targets.items():
         t.copy_(state[k])
@@ -613,5 +641,9 @@ class CoDesignEnv:
         raise ValueError(f"actions.{name} must have shape {list(shape)}, got {list(t.shape)}")
       if t.device != self.device:
         raise ValueError(f"actions.{name} is on {t.device}, the env is on {self.device}")
-    if actions.topology.is_floating_point():
-      raise ValueError(f"actions.topology must be an integer tensor, got {actions.topology.dtype}")
+    topology = actions.topology.dtype
+    if topology.is_floating_point or topology.is_complex or topology == torch.bool:
+      raise ValueError(f"actions.topology must be an integer tensor, got {topology}")
+    for name in ("attributes", "control"):
+      if not getattr(actions, name).is_floating_point():
+        raise ValueError(f"actions.{name} must be a real floating tensor, got {getattr(actions, name).dtype}")

@@ -142,7 +142,7 @@ def make_reward_kernel(spec, layout: RootLayout):
 
   Inputs: control [N] int32 (the world took a control step), root_x_before [N], cube_before
   [N, 2] (Pusher cube slides), qpos [N, nq], qvel [N, nv], qacc [N, nv], h_ground [N], action [N, L] raw
-  control per creation-order row, num_limbs [N] int32. Non-finite states terminate with reward 0.
+  control per creation-order row, num_limbs [N] int32. Non-finite states and rewards terminate with reward 0.
   """
   family = spec.family
   dt = float(spec.dt)
@@ -210,7 +210,11 @@ def make_reward_kernel(spec, layout: RootLayout):
       reward += proximity_w / (1.0 + gap)
     else:
       reward = (qpos[w, 0] - root_x_before[w]) / dt
-    reward_out[w] = reward - cost
+    reward -= cost
+    if not wp.isfinite(reward):  # a non-finite motor command (or state of a task without the state check)
+      terminated_out[w] = 1
+      return
+    reward_out[w] = reward
     done = bool(False)
     if wp.static(family == "3d"):
       z = qpos[w, 2]

@@ -188,6 +188,24 @@ def test_flat_action_layout():
   assert back.view(N, L, 7)[..., 6].tolist() == [[0.0, 1.0, 1.0], [2.0, 2.0, 0.0]]
   with pytest.raises(ValueError, match="shape"):
     flat_to_env_actions(torch.zeros(N, L * 7 + 1), L)
+  flat.view(N, L, 7)[0, 0, 6] = float("nan")
+  assert flat_to_env_actions(flat, L).topology[0, 0].item() == 0  # NaN is a no-op
+  with pytest.raises(TypeError, match="actions must be a torch.Tensor, got ndarray"):
+    flat_to_env_actions(np.zeros((N, L * 7)), L)
+
+
+def test_gym_step_rejects_actions_outside_its_space(venv):
+  venv.reset(seed=0)
+  good = _zero_gym_actions(venv)
+  cases = [
+    ({**good, "topology": np.full_like(good["topology"], 5)}, "must hold the classes 0, 1, 2, got \\[5\\]"),
+    ({**good, "topology": good["topology"] + 0.5}, "must hold the classes 0, 1, 2, got \\[0.5\\]"),
+    ({**good, "control": np.full_like(good["control"], np.nan)}, "actions\\['control'\\] must be finite reals"),
+    ({**good, "toplogy": good["topology"]}, "got \\['attributes', 'control', 'toplogy', 'topology'\\]"),
+  ]
+  for actions, message in cases:
+    with pytest.raises(ValueError, match=message):
+      venv.step(actions)
 
 
 def test_rsl_attributes_and_observations():

@@ -224,6 +224,33 @@ def test_non_finite_state_terminates_only_its_world():
   assert torch.isfinite(env.qpos).all() and env.stage[1].item() == 0
 
 
+def test_non_finite_control_terminates_only_its_world():
+  """A NaN motor command cannot be seen on the host without a sync: its world ends like a non-finite state."""
+  env, twin = CoDesignEnv("crawler", 3, seed=7), CoDesignEnv("crawler", 3, seed=7)
+  for e in (env, twin):
+    e.reset()
+    to_control(e)
+  control = torch.full((3, env.num_limbs), 0.3)
+  bad = control.clone()
+  bad[1, 1] = float("nan")
+  _, reward, terminated, _, info = env.step(zeros(env, control=bad))
+  _, reward_twin, *_ = twin.step(zeros(twin, control=control))
+  assert terminated.tolist() == [False, True, False] and reward[1].item() == 0.0 and info["episode_done"][1]
+  assert torch.isfinite(info["episode_return"]).all()
+  for w in (0, 2):
+    assert torch.equal(env.qpos[w], twin.qpos[w]) and reward[w] == reward_twin[w]
+
+
+def test_actions_with_autograd_history_leave_the_env_free_of_it():
+  env = CoDesignEnv("cheetah", 2)
+  env.reset()
+  weight = torch.ones((), requires_grad=True)
+  for _ in range(8):  # design steps (latents) and control steps
+    actions = zeros(env)
+    env.step(EnvActions(actions.topology, actions.attributes * weight, actions.control * weight))
+  assert not any(v.requires_grad for v in env.state_dict().values() if isinstance(v, torch.Tensor))
+
+
 def test_stepper_height_observation():
   env = CoDesignEnv("stepper", 2, seed=8)
   obs = env.reset()
@@ -262,8 +289,51 @@ def test_bad_actions_raise():
     env.step(zeros(env, topology=torch.zeros(2, 14)))
   with pytest.raises(TypeError):
     env.step(EnvActions(topology=np.zeros((2, 14)), attributes=torch.zeros(2, 14, 5), control=torch.zeros(2, 14)))
+  with pytest.raises(ValueError, match="actions.topology must be an integer tensor, got torch.bool"):
+    env.step(zeros(env, topology=torch.zeros(2, 14, dtype=torch.bool)))
+  with pytest.raises(ValueError, match="actions.control must be a real floating tensor, got torch.int64"):
+    env.step(zeros(env, control=torch.zeros(2, 14, dtype=torch.int64)))
   with pytest.raises(ValueError, match="(?i)step_graph=True is not available for terraincrosser"):
     CoDesignEnv("terraincrosser", 2, step_graph=True)
+
+
+def test_bad_constructor_arguments_raise():
+  with pytest.raises(TypeError, match="num_worlds must be an integer, got 2.5"):
+    CoDesignEnv("cheetah", 2.5)
+  with pytest.raises(TypeError, match="seed must be an integer, got '3'"):
+    CoDesignEnv("cheetah", 2, seed="3")
+  with pytest.raises(TypeError, match="task must be a task name or a TaskSpec, got NoneType"):
+    CoDesignEnv(None, 2)
+  with pytest.raises(ValueError, match="device must be cpu or cuda"):
+    CoDesignEnv("cheetah", 2, device="meta")
+  env = CoDesignEnv("cheetah", 2, device="cpu:0", seed=np.int64(3))  # the CPU, however named
+  assert env.device == torch.device("cpu")
+  env.reset()
+  env.step(zeros(env))
+
+
+def test_load_state_dict_checks_before_it_copies():
+  env = CoDesignEnv("cheetah", 2, seed=1)
+  env.reset()
+  to_control(env)
+  before = env.state_dict()
+  other = CoDesignEnv(get_task("swimmer"), 2).state_dict()
+  with pytest.raises(ValueError, match="not of this env's task spec \\('cheetah'\\)"):
+    env.load_state_dict(other)
+  from gecode_warp.tasks import paper_variant
+
+  with pytest.raises(ValueError, match="another task or variant"):
+    env.load_state_dict(CoDesignEnv(paper_variant(get_task("cheetah")), 2).state_dict())
+  fresh = CoDesignEnv("cheetah", 2, seed=2).state_dict()
+  wrong = {**fresh, "stage": fresh["stage"].to(torch.int32)}
+  with pytest.raises(ValueError, match="env state 'stage' is torch.int32 \\[2\\], this env needs torch.int64"):
+    env.load_state_dict(wrong)
+  with pytest.raises(KeyError, match="lacks \\['generator'\\]"):
+    env.load_state_dict({k: v for k, v in fresh.items() if k != "generator"})
+  with pytest.raises(RuntimeError):
+    env.load_state_dict({**fresh, "generator": torch.zeros(3, dtype=torch.uint8)})
+  after = env.state_dict()
+  assert all(torch.equal(v, after[k]) for k, v in before.items() if isinstance(v, torch.Tensor))
 
 
 def test_physics_overflow_is_reported_per_world():
