@@ -1,6 +1,6 @@
 """Proof that `CoDesignEnv.step` issues no host synchronisation (CUDA only).
 
-Warms the env up (compiles kernels, captures the physics, commit and lift graphs), then runs
+Warms the env up (compiles kernels, captures the physics graph or, with --step-graph, the whole-step graph), then runs
 `--steps` env steps with random actions under `torch.cuda.set_sync_debug_mode("error")`, which
 raises on any synchronising torch call (`.item()`, `nonzero`, device-to-host copies, ...).
 

@@ -160,8 +160,8 @@ class TrainConfig:
   eval: str | None = _help("evaluate this checkpoint deterministically instead of training", default=None)
   eval_episodes: int = _help("episodes per deterministic evaluation", default=64)
   eval_every: int = _help(
-    "epochs between deterministic evaluations logged during training (exec_R_eps; each runs --eval-episodes episodes"
-    " in a fresh env, seconds on a GPU; 0: never)",
+    "epochs between deterministic evaluations logged during training (BodyGen's exec_R_eps, TensorBoard"
+    " eval/return; each runs --eval-episodes episodes in a fresh env, seconds on a GPU; 0: never)",
     default=100,
   )
   ppo: PPOConfig = field(default_factory=PPOConfig)

@@ -15,7 +15,7 @@ design commit, resets) is one CUDA graph instead, captured at the third step aft
 warm-up steps and replayed on static action buffers; it is opt-in until a GPU run has checked it
 against the eager step (`tests/test_cuda_graphs.py`). TerrainCrosser's raise-until-clear lift is
 a device loop whose condition is read on the host after each iteration (`graphs.DeviceLoop`, one
-synchronisation), because its collision body is not known to be allocation-free; its step always
+synchronisation per iteration), because its collision body is not known to be allocation-free; its step always
 runs eagerly around the physics graph.
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")

@@ -1,6 +1,6 @@
 """The padded superset model of a task and the writer that puts designs into its worlds [16].
 
-`SupersetModel(task, num_worlds)` compiles the task's full slot tree once with `mujoco`, puts it
+`SupersetModel(space, num_worlds)` (a `DesignSpace`) compiles the task's full slot tree once with `mujoco`, puts it
 on the Warp device with per-world rows for every field a design changes (`DESIGN_FIELDS`) and
 every constant MuJoCo derives from them (`DERIVED_FIELDS`), and installs the per-world contact
 filter of absent slots. `write(state, worlds)` and the masked `commit(state, mask)` turn designs
