@@ -32,8 +32,10 @@ from .ppo.gecode import GeCodePPO
 from .tasks import get_task, paper_variant
 
 CHECKPOINT = "checkpoint.pt"
-RESUME_FLAGS = ("interactions", "log_every", "checkpoint_every", "eval_every", "eval_episodes")
+RESUME_FLAGS = ("interactions", "log_every", "checkpoint_every", "eval_every", "eval_episodes", "gecode.encoder")
 """The fields a resumed run takes from its command line (besides --device); the rest is its saved config."""
+EVAL_FLAGS = ("eval_episodes", "gecode.encoder")
+"""The fields an evaluation takes from its command line (besides --device)."""
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
@@ -184,7 +186,7 @@ class Trainer:
         getattr(p, k).copy_(g[k])
       p.generator.set_state(g["generator"])
     torch.set_rng_state(mine["rng"]["torch"])
-    if "cuda" in mine["rng"] and dev.type == "cuda":  # a CUDA run resumed on the CPU has no CUDA stream to restore
+    if "cuda" in mine["rng"] and dev.type == "cuda":  # a CUDA run resumed on the CPU has no CUDA generator
       torch.cuda.set_rng_state(mine["rng"]["cuda"], dev)
     self.epoch, self.interactions = state["epoch"], state["interactions"]
 
@@ -337,8 +339,9 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
   """The run's resolved config and the checkpoint it resumes or evaluates (None for a new run).
 
   A resumed run keeps its saved config but for `RESUME_FLAGS` and --device given with --resume, and writes to the
-  directory it was resumed from; an evaluation uses the saved config with --eval-episodes worlds, on --device (default:
-  cuda if available). Any other flag given with --resume or --eval is an error, not silently ignored.
+  directory it was resumed from; an evaluation uses the saved config but for `EVAL_FLAGS`, with --eval-episodes
+  worlds, on --device (default: cuda if available). Any other flag given with --resume or --eval is an error, not
+  silently ignored.
   """
   cfg = dataclasses.replace(cfg, device=distributed.setup(cfg.device))  # torchrun: join the process group
   if cfg.resume and cfg.eval:
@@ -346,11 +349,11 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
   if cfg.resume:
     state = _load_checkpoint(Path(cfg.resume) / CHECKPOINT)
     free = set(RESUME_FLAGS)
-    changes = {k: getattr(cfg, k) for k in free & given} | {"run_dir": cfg.resume, "resume": cfg.resume}
+    changes = {k: getattr(cfg, k) for k in free & given if "." not in k} | {"run_dir": cfg.resume, "resume": cfg.resume}
     changes["device"] = cfg.device or state["config"]["device"]
   elif cfg.eval:
     state = _load_checkpoint(Path(cfg.eval))
-    free = {"eval_episodes"}
+    free = set(EVAL_FLAGS)
     changes = {"eval": cfg.eval, "eval_episodes": cfg.eval_episodes, "num_worlds": cfg.eval_episodes, "resume": None}
     changes["device"] = cfg.device
   else:
@@ -362,7 +365,10 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
       f"{mode} runs the checkpoint's saved config: with it only {_flags(free | {'device'})} may be given, not "
       f"{_flags(fixed)}"
     )
-  return resolve(_saved_config(state, **changes)), state
+  saved = _saved_config(state, **changes)
+  if "gecode.encoder" in given:  # the same frozen encoder at another path (a run moved to another machine)
+    saved = dataclasses.replace(saved, gecode=dataclasses.replace(saved.gecode, encoder=cfg.gecode.encoder))
+  return resolve(saved), state
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,6 +1,7 @@
 """A short GeCode run: RAE encoder, Morphogene-conditioned training, anchor logs, exact resume."""
 
 import json
+import shutil
 
 import pytest
 import torch
@@ -81,8 +82,11 @@ def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
     torch.testing.assert_close(resumed["policy"][k], v, rtol=0, atol=0)
   torch.testing.assert_close(resumed["pool"]["genes"], final["pool"]["genes"], rtol=0, atol=0)
   # evaluation acts with the trained anchors: the saved pool's most probable one
-  cfg, state = parse_config(TrainConfig, ["--eval", str(straight / CHECKPOINT), "--eval-episodes", "2"], finish=_finish)
-  assert cfg.num_worlds == 2 and cfg.algo == "gecode"
+  moved = tmp_path / "moved_encoder.pt"  # the same encoder at another path, as on another machine
+  shutil.copy(encoder, moved)
+  argv = ["--eval", str(straight / CHECKPOINT), "--eval-episodes", "2", "--gecode.encoder", str(moved)]
+  cfg, state = parse_config(TrainConfig, argv, finish=_finish)
+  assert cfg.num_worlds == 2 and cfg.algo == "gecode" and cfg.gecode.encoder == str(moved)
   trainer = Trainer(cfg)
   trainer.load_weights(state)
   torch.testing.assert_close(trainer.ppo.pool.genes, final["pool"]["genes"], rtol=0, atol=0)

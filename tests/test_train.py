@@ -94,13 +94,16 @@ def test_resume_and_eval_refuse_flags_they_would_ignore(tmp_path, capsys):
   run = tmp_path / "run"
   main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "0"])
   capsys.readouterr()
-  free = "--checkpoint-every, --device, --eval-episodes, --eval-every, --interactions, --log-every"
+  free = "--checkpoint-every, --device, --eval-episodes, --eval-every, --gecode.encoder, --interactions, --log-every"
   for argv, message in [
     (
       ["--resume", str(run), "--task", "walker-hard", "--ppo.clip", "0.1"],
       f"only {free} may be given, not --ppo.clip, --task",
     ),
-    (["--eval", str(run / CHECKPOINT), "--seed", "4"], "only --device, --eval-episodes may be given, not --seed"),
+    (
+      ["--eval", str(run / CHECKPOINT), "--seed", "4"],
+      "only --device, --eval-episodes, --gecode.encoder may be given, not --seed",
+    ),
   ]:
     with pytest.raises(SystemExit) as exit_info:
       main(argv)
