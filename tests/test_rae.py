@@ -1,5 +1,6 @@
 """The Morphogene-space RAE: morphology vectors, data set, losses against hand-computed values, training and CLI."""
 
+import dataclasses
 import json
 import math
 
@@ -159,6 +160,16 @@ def test_short_training_lowers_the_loss_and_gives_metrics(walker):
   assert 0.0 <= metrics["topology_1nn"] <= 1.0
   assert -1.0 <= metrics["spearman"] <= 1.0
   assert set(metrics["losses"]) == {"total", "attr", "mask", "reg", "topo", "tree"}
+
+
+def test_evaluation_losses_count_every_held_out_design(walker):
+  """Held-out losses use the remainder batch too: the code regulariser (a per-design mean) over batches of 256, 256
+  and 88 equals its value over one batch of all 600."""
+  space, generator, _, model, _ = walker
+  held_out = MorphologyDataset(space, 600, generator)
+  batched = evaluate_rae(model, held_out, dataclasses.replace(TINY, batch=256), generator, pairs=10)
+  whole = evaluate_rae(model, held_out, dataclasses.replace(TINY, batch=1024), generator, pairs=10)
+  assert batched["losses"]["reg"] == pytest.approx(whole["losses"]["reg"], rel=1e-5)
 
 
 def test_total_weights_the_components_and_ablations(walker):

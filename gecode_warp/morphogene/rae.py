@@ -304,26 +304,33 @@ def spearman_latent_ted(
 
 
 # --------------------------------------------------------------------------------------- training
-def _batches(n: int, batch: int, generator: torch.Generator | None, device: torch.device) -> list[torch.Tensor]:
-  """Shuffled index batches of size `batch` (the remainder is dropped), or one batch of all n if n < batch."""
+def _batches(
+  n: int, batch: int, generator: torch.Generator | None, device: torch.device, keep_remainder: bool
+) -> list[torch.Tensor]:
+  """Shuffled index batches of size `batch`; the last n % batch indices form a smaller last batch with
+  `keep_remainder` (evaluation: every design counts), else they are dropped (training: a fresh shuffle each epoch
+  drops others). One batch of all n if n < batch."""
   perm = torch.randperm(n, generator=generator, device=device)
   if n < batch:
     return [perm]
-  return list(perm[: n // batch * batch].view(-1, batch))
+  full = list(perm[: n // batch * batch].view(-1, batch))
+  return full + [perm[n // batch * batch :]] if keep_remainder and n % batch else full
 
 
 def _mean_losses(
   model: RAE, cfg: RAEConfig, data: MorphologyDataset, generator: torch.Generator | None, step: Callable | None
 ) -> dict[str, float]:
-  """Mean losses over one shuffled pass of `data`; `step(total)` is called per batch (training) if given."""
+  """Mean losses over one shuffled pass of `data`, batches weighted by their size; `step(total)` is called per
+  batch if given (training, which drops the remainder batch; evaluation keeps it)."""
   sums = torch.zeros(len(LOSS_KEYS), device=data.vec.device)
-  batches = _batches(len(data), cfg.batch, generator, data.vec.device)
+  batches = _batches(len(data), cfg.batch, generator, data.vec.device, keep_remainder=step is None)
   for idx in batches:
     losses = rae_losses(model, cfg, data.vec[idx], data.presence[idx], data.classes[idx], data.distances, generator)
     if step is not None:
       step(losses["total"])
-    sums += torch.stack([losses[k].detach() for k in LOSS_KEYS])
-  return dict(zip(LOSS_KEYS, (sums / len(batches)).tolist(), strict=True))  # one host transfer
+    sums += len(idx) * torch.stack([losses[k].detach() for k in LOSS_KEYS])
+  count = sum(len(idx) for idx in batches)
+  return dict(zip(LOSS_KEYS, (sums / count).tolist(), strict=True))  # one host transfer
 
 
 def train_rae(
@@ -388,7 +395,7 @@ def evaluate_rae(
   """Held-out diagnostics [13.8] on `data` (model in eval mode; its mode is restored).
 
   Returns:
-    {"losses": mean `LOSS_KEYS` over batches of `cfg.batch`, "topology_1nn": float in [0, 1],
+    {"losses": mean `LOSS_KEYS` over all of `data` in batches of `cfg.batch`, "topology_1nn": float in [0, 1],
     "spearman": float in [-1, 1] over `pairs` random pairs, "classes": number of topology classes}.
   """
   was_training = model.training
