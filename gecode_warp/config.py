@@ -146,6 +146,15 @@ class TrainConfig:
     "replay each env step from one CUDA graph (CUDA only, not TerrainCrosser; opt-in until checked on a GPU)",
     default=False,
   )
+  nconmax: int | None = _help(
+    "contacts per world the physics holds (default: slots + 16); raise it if the log reports physics overflows",
+    default=None,
+  )
+  njmax: int | None = _help(
+    "constraint rows per world the physics holds (default: 8 x slots + nv); raise it if the log reports physics"
+    " overflows",
+    default=None,
+  )
   matmul: Literal["highest", "high"] = _help(
     "float32 matmul precision, set process-wide by torch.set_float32_matmul_precision: highest (full fp32) or high"
     " (TF32 tensor cores on CUDA GPUs that have them; no effect on CPU)",
@@ -172,6 +181,8 @@ class TrainConfig:
       self,
       task=_TASK,
       num_worlds=_optional(_COUNT),
+      nconmax=_optional(_COUNT),
+      njmax=_optional(_COUNT),
       interactions=_COUNT,
       log_every=_COUNT,
       checkpoint_every=_COUNT,

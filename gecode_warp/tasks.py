@@ -131,6 +131,11 @@ class TaskSpec:
       raise ValueError(f"{self.name}: initial[0] must be the root (parent -1)")
     if self.max_depth < 2 or self.max_children < 1:
       raise ValueError(f"{self.name}: max_depth {self.max_depth} / max_children {self.max_children}")
+    if self.num_topology_steps < 1 or self.num_attribute_steps != 1:  # the env's stage machine runs exactly these
+      raise ValueError(
+        f"{self.name}: the env runs >= 1 topology steps and exactly 1 attribute step, got num_topology_steps"
+        f" {self.num_topology_steps} and num_attribute_steps {self.num_attribute_steps}"
+      )
 
   @property
   def dt(self) -> float:

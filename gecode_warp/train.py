@@ -102,7 +102,13 @@ class Trainer:
     torch.manual_seed(cfg.seed)  # identical networks on every rank
     self.spec = paper_variant(get_task(cfg.task)) if cfg.paper_variant else get_task(cfg.task)
     self.env = CoDesignEnv(
-      self.spec, cfg.num_worlds, device=cfg.device, seed=cfg.seed + 1000 * self.rank, step_graph=cfg.step_graph
+      self.spec,
+      cfg.num_worlds,
+      device=cfg.device,
+      seed=cfg.seed + 1000 * self.rank,
+      step_graph=cfg.step_graph,
+      nconmax=cfg.nconmax,
+      njmax=cfg.njmax,
     )
     self.ppo = make_learner(self.env, cfg)
     for net in (self.ppo.policy, self.ppo.critic):
@@ -256,13 +262,15 @@ class Trainer:
     episodes = values.pop("episodes")
     mean = lambda k: values.pop(k) / episodes if episodes else float("nan")  # noqa: E731
     ret, length, limbs = mean("return_sum"), mean("length_sum"), mean("limb_sum")
+    overflows = int(values.pop("overflow_episodes"))
     n_log = self.cfg.log_every
     losses = {k: v / n_log for k, v in values.items()}
     print(
       f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s | episodes {int(episodes):6d}"
       f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {losses['policy_loss']:+.4f}"
       f" | value {losses['value_loss']:.4f}"
-      + (f" | hits {losses['hit_rate']:.2f} | genes {losses['alive']:.0f}" if "hit_rate" in losses else ""),
+      + (f" | hits {losses['hit_rate']:.2f} | genes {losses['alive']:.0f}" if "hit_rate" in losses else "")
+      + (f" | {overflows} episodes overflowed the physics capacity" if overflows else ""),
       flush=True,
     )
     if isinstance(self.ppo, GeCodePPO):  # anchor trajectories (for PCA plots), sampling distribution, survivors
@@ -282,6 +290,7 @@ class Trainer:
       "episode/return": ret,
       "episode/length": length,
       "design/limbs": limbs,
+      "episode/physics_overflows": overflows,
       "perf/steps_per_s": steps_per_s,
       **{f"loss/{k}": v for k, v in losses.items()},
     }.items():
@@ -292,7 +301,10 @@ class Trainer:
   # -------------------------------------------------------------------------------- evaluation
   def evaluate(self, episodes: int, top: int = 3) -> dict:
     """Deterministic episodes in a fresh env of `episodes` worlds: mean return and best designs."""
-    env = CoDesignEnv(self.spec, episodes, device=self.env.device, seed=self.cfg.seed + 1)
+    cfg = self.cfg
+    env = CoDesignEnv(
+      self.spec, episodes, device=self.env.device, seed=cfg.seed + 1, nconmax=cfg.nconmax, njmax=cfg.njmax
+    )
     obs = env.reset()
     returns = torch.full((episodes,), float("nan"), device=env.device)
     designs = env.space.initial(episodes)

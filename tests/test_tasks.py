@@ -48,6 +48,13 @@ def test_unknown_task_lists_valid_names():
     get_task("ant")
 
 
+@pytest.mark.parametrize(("topology", "attribute"), [(0, 1), (5, 2), (5, 0)])
+def test_specs_refuse_stage_counts_the_env_does_not_run(topology, attribute):
+  """The env runs >= 1 topology steps then exactly 1 attribute step; design-state storage is sized by these counts."""
+  with pytest.raises(ValueError, match=f"got num_topology_steps {topology} and num_attribute_steps {attribute}"):
+    dataclasses.replace(get_task("cheetah"), num_topology_steps=topology, num_attribute_steps=attribute)
+
+
 def test_specs_are_frozen():
   with pytest.raises(dataclasses.FrozenInstanceError):
     get_task("crawler").timestep = 1.0

@@ -67,6 +67,14 @@ def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
   assert json.loads((moved / "config.json").read_text())["interactions"] == 240
 
 
+def test_physics_overflows_are_logged(tmp_path, capsys):
+  """njmax 2 cannot hold a cheetah's floor contacts: the episodes that overflowed are counted in the log line."""
+  main(ARGS + ["--njmax", "2", "--interactions", "600", "--run-dir", str(tmp_path), "--eval-every", "0"])
+  out = capsys.readouterr().out
+  assert "episodes overflowed the physics capacity" in out
+  assert json.loads((tmp_path / "config.json").read_text())["njmax"] == 2
+
+
 @pytest.mark.parametrize(
   ("argv", "message"),
   [

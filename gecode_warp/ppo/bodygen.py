@@ -31,6 +31,9 @@ from .returns import DesignReturns, control_gae
 
 _STAGES = (0, 1, 2)
 _LOSSES = ("policy_loss", "value_loss", "entropy", "clip_fraction")
+EPISODE_STATS = ("episodes", "return_sum", "length_sum", "limb_sum", "overflow_episodes")
+"""Sums over the episodes that ended in a rollout (`collect`): count, returns, lengths, limb counts, and episodes
+whose physics overflowed its contact or constraint capacity (`info["physics_overflow"]`)."""
 
 
 @dataclass
@@ -172,9 +175,9 @@ class BodyGenPPO:
       )
 
   def collect(self) -> dict[str, torch.Tensor]:
-    """One rollout of `horizon` steps; returns device scalars of the episodes that ended in it."""
+    """One rollout of `horizon` steps; returns device scalars of the episodes that ended in it (`EPISODE_STATS`)."""
     env, s = self.env, self.store
-    stats = {k: torch.zeros((), device=env.device) for k in ("episodes", "return_sum", "length_sum", "limb_sum")}
+    stats = {k: torch.zeros((), device=env.device) for k in EPISODE_STATS}
     obs = env.obs
     for t in range(self.horizon):
       self._put_obs(t, obs)
@@ -217,6 +220,7 @@ class BodyGenPPO:
       stats["return_sum"] += (w * info["episode_return"]).sum()
       stats["length_sum"] += (w * info["episode_length"].float()).sum()
       stats["limb_sum"] += (w * final.limb_valid.sum(1).float()).sum()
+      stats["overflow_episodes"] += (w * (info["physics_overflow"] != 0).float()).sum()
     self._put_obs(self.horizon, obs)
     s["gene"][self.horizon].copy_(self.current_gene())
     return stats
