@@ -337,6 +337,17 @@ def _saved_config(state: dict, **changes) -> TrainConfig:
   return dataclasses.replace(TrainConfig(**saved, **nested), **changes)
 
 
+def _with_fields(saved: TrainConfig, source: TrainConfig, names) -> TrainConfig:
+  """`saved` with the fields `names` (dotted for nested ones, e.g. "gecode.encoder") taken from `source`."""
+  for name in names:
+    outer, _, inner = name.partition(".")
+    value = getattr(source, outer)
+    if inner:
+      value = dataclasses.replace(getattr(saved, outer), **{inner: getattr(value, inner)})
+    saved = dataclasses.replace(saved, **{outer: value})
+  return saved
+
+
 def _flags(names) -> str:
   return ", ".join("--" + n.replace("_", "-") for n in sorted(names))
 
@@ -361,8 +372,7 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
   if cfg.resume:
     state = _load_checkpoint(Path(cfg.resume) / CHECKPOINT)
     free = set(RESUME_FLAGS)
-    changes = {k: getattr(cfg, k) for k in free & given if "." not in k} | {"run_dir": cfg.resume, "resume": cfg.resume}
-    changes["device"] = cfg.device or state["config"]["device"]
+    changes = {"run_dir": cfg.resume, "resume": cfg.resume, "device": cfg.device or state["config"]["device"]}
   elif cfg.eval:
     state = _load_checkpoint(Path(cfg.eval))
     free = set(EVAL_FLAGS)
@@ -377,10 +387,7 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
       f"{mode} runs the checkpoint's saved config: with it only {_flags(free | {'device'})} may be given, not "
       f"{_flags(fixed)}"
     )
-  saved = _saved_config(state, **changes)
-  if "gecode.encoder" in given:  # the same frozen encoder at another path (a run moved to another machine)
-    saved = dataclasses.replace(saved, gecode=dataclasses.replace(saved.gecode, encoder=cfg.gecode.encoder))
-  return resolve(saved), state
+  return resolve(_with_fields(_saved_config(state, **changes), cfg, free & given)), state
 
 
 def main(argv: list[str] | None = None) -> None:
