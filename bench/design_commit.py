@@ -30,6 +30,7 @@ wp.config.log_level = wp.LOG_WARNING  # hide Warp's init banner and per-module l
 import mujoco_warp as mjw  # noqa: E402
 
 from gecode_warp import DesignSpace  # noqa: E402
+from gecode_warp.devices import default_device, simulation_device  # noqa: E402
 from gecode_warp.superset import SupersetModel  # noqa: E402
 
 COMMIT_SIZES = (16, 64, 256)
@@ -130,19 +131,17 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def main() -> None:
-  default_device = "cuda" if torch.cuda.is_available() else "cpu"
+  device = default_device()
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
   p.add_argument("--num-worlds", nargs="+", type=int, default=[1024, 4096, 8192])
-  p.add_argument("--device", default=default_device, help=f"torch device (default {default_device})")
+  p.add_argument("--device", default=device, help=f"torch device (default {device})")
   p.add_argument("--repeats", type=int, default=None, help="timed physics steps (default 100 on CUDA, 5 on CPU)")
   p.add_argument("--commit-repeats", type=int, default=None, help="commit/set_const repeats (default 10 / 3)")
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", type=Path, default=None, help="directory for design_commit.md and design_commit.json")
   args = p.parse_args()
-  device = torch.device(args.device)
-  if device.type == "cuda" and device.index is None:
-    device = torch.device("cuda", 0)
+  device = simulation_device(args.device)
   cuda = device.type == "cuda"
   repeats = args.repeats or (100 if cuda else 5)
   commit_repeats = args.commit_repeats or (10 if cuda else 3)

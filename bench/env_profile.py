@@ -24,6 +24,7 @@ wp.config.log_level = wp.LOG_WARNING
 
 from env_throughput import NUM_ACTION_SETS, env_controls, random_actions, raw_physics, sync  # noqa: E402
 
+from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv  # noqa: E402
 
 
@@ -70,7 +71,7 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--tasks", nargs="+", default=["crawler"])
   parser.add_argument("--num-worlds", type=int, default=4096)
-  parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+  parser.add_argument("--device", default=default_device())
   parser.add_argument("--warmup", type=int, default=60)
   parser.add_argument("--steps", type=int, default=20)
   parser.add_argument("--top", type=int, default=20, help="kernels listed")

@@ -41,6 +41,7 @@ wp.config.log_level = wp.LOG_WARNING  # hide Warp's init banner and per-module l
 
 import mujoco_warp as mjw  # noqa: E402
 
+from gecode_warp.devices import default_device, simulation_device  # noqa: E402
 from gecode_warp.env import STAGE_CONTROL, CoDesignEnv, EnvActions  # noqa: E402
 from gecode_warp.export import export_mjcf  # noqa: E402
 
@@ -208,11 +209,11 @@ def markdown_table(rows: list[dict]) -> str:
 
 
 def main() -> None:
-  default_device = "cuda" if torch.cuda.is_available() else "cpu"
+  device = default_device()
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
   p.add_argument("--num-worlds", nargs="+", type=int, default=[1024, 4096, 8192])
-  p.add_argument("--device", default=default_device, help=f"torch device (default {default_device})")
+  p.add_argument("--device", default=device, help=f"torch device (default {device})")
   p.add_argument("--steps", type=int, default=None, help="timed env steps (default 200 on CUDA, 10 on CPU)")
   p.add_argument("--warmup", type=int, default=None, help="warm-up env steps (default 100 on CUDA, 30 on CPU)")
   p.add_argument("--cpu-designs", type=int, default=64, help="env worlds exported for the CPU MuJoCo baseline")
@@ -221,9 +222,7 @@ def main() -> None:
   p.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
   p.add_argument("--out", type=Path, default=None, help="directory for env_throughput.md and env_throughput.json")
   args = p.parse_args()
-  device = torch.device(args.device)
-  if device.type == "cuda" and device.index is None:
-    device = torch.device("cuda", 0)
+  device = simulation_device(args.device)
   cuda = device.type == "cuda"
   args.steps = args.steps or (200 if cuda else 10)
   args.warmup = max(30, args.warmup or (100 if cuda else 30))

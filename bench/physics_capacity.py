@@ -21,6 +21,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 from gecode_warp.design import DesignSpace  # noqa: E402
+from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv, EnvActions  # noqa: E402
 from gecode_warp.superset import compile_slot_model  # noqa: E402
 
@@ -43,7 +44,7 @@ def main() -> None:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
   p.add_argument("--num-worlds", type=int, default=64)
-  p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+  p.add_argument("--device", default=default_device())
   args = p.parse_args()
   print("| task | worlds | device | capacity | nconmax | njmax | physics step ms | max nefc | overflow |")
   print("|---|---|---|---|---|---|---|---|---|")

@@ -24,6 +24,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 from gecode_warp.config import PPOConfig  # noqa: E402
+from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv  # noqa: E402
 from gecode_warp.ppo.bodygen import BodyGenPPO  # noqa: E402
 
@@ -37,7 +38,7 @@ def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--task", default="crawler")
   parser.add_argument("--num-worlds", type=int, default=4096)
-  parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+  parser.add_argument("--device", default=default_device())
   parser.add_argument("--warmup", type=int, default=2)
   parser.add_argument("--epochs", type=int, default=5)
   parser.add_argument("--batch", type=int, default=50_000)

@@ -13,6 +13,8 @@ import os
 import torch
 import torch.distributed as dist
 
+from .devices import default_device
+
 
 def active() -> bool:
   return dist.is_available() and dist.is_initialized()
@@ -30,7 +32,7 @@ def setup(device: str | None) -> str | None:
   """Join the process group when launched by torchrun (WORLD_SIZE > 1); returns this rank's device."""
   if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or active():
     return device
-  cuda = (device or ("cuda" if torch.cuda.is_available() else "cpu")).startswith("cuda")
+  cuda = (device or default_device()).startswith("cuda")
   dist.init_process_group("nccl" if cuda else "gloo")
   if cuda:
     local = int(os.environ.get("LOCAL_RANK", "0"))

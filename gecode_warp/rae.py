@@ -22,7 +22,7 @@ import torch
 from .cli import parse_config
 from .config import _COUNT, _TASK, _check, _help
 from .design import DesignSpace
-from .env import simulation_device
+from .devices import default_device, simulation_device
 from .morphogene.data import MorphologyDataset
 from .morphogene.rae import RAEConfig, evaluate_rae, save_encoder, train_rae
 
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     RAERunConfig,
     argv,
     description=__doc__,
-    finish=lambda run, _: (run, simulation_device(run.device or ("cuda" if torch.cuda.is_available() else "cpu"))),
+    finish=lambda run, _: (run, simulation_device(run.device or default_device())),
   )
   out = Path(run.out or f"runs/rae/{run.task}")
   cfg = RAEConfig(**{f.name: getattr(run, f.name) for f in dataclasses.fields(RAEConfig)})

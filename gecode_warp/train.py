@@ -23,7 +23,8 @@ import warp as wp
 from . import distributed
 from .cli import parse_config
 from .config import GeCodeConfig, PPOConfig, TrainConfig
-from .env import CoDesignEnv, simulation_device
+from .devices import default_device, simulation_device
+from .env import CoDesignEnv
 from .export import export_mjcf
 from .morphogene.genes import MorphogeneConfig
 from .morphogene.rae import load_encoder
@@ -40,7 +41,7 @@ EVAL_FLAGS = ("eval_episodes", "gecode.encoder")
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
   """Fill the defaults: CUDA if available, else CPU with a small world count; GeCode's encoder path (checked)."""
-  device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
+  device = cfg.device or default_device()
   simulation_device(device)  # ValueError names a device the env cannot run on
   worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if device.startswith("cuda") else 16)
   gecode = cfg.gecode
