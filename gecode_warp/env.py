@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .design import DesignSpace
+from .design import DesignSpace, DesignState
 from .devices import simulation_device
 from .graphs import DeviceLoop
 from .kernels.env_terms import (
@@ -62,7 +62,12 @@ STAGE_TOPOLOGY, STAGE_ATTRIBUTE, STAGE_CONTROL = 0, 1, 2
 _REST_LIFT = 100.0
 """Design-stage worlds wait this far above their home pose, clear of every contact."""
 _MAX_LIFTS = 100
-"""TerrainCrosser raise-until-clear stops after this many 0.05 m raises (5 m)."""
+"""TerrainCrosser raise-until-clear stops after this many 0.05 m raises (5 m).
+
+No finite state reaches the cap: a TerrainCrosser body ends at most 2.7 m below its root (3 limbs of |o| <= 0.71 m,
+then ext_start <= 0.5 m and radius <= 0.08 m), so it bounds the loop only for a non-finite design, which its first
+control step terminates.
+"""
 _EAGER_STEPS = 2
 """Steps run eagerly on CUDA before the step graph is captured (loading every kernel on the way)."""
 
@@ -464,7 +469,8 @@ class CoDesignEnv:
 
   def load_state_dict(self, state: dict[str, torch.Tensor | str]) -> None:
     """Restore `state_dict()` of an env of the same task spec and world count, the per-world model rows included;
-    observations are recomputed. Everything is checked before anything is copied."""
+    observations are recomputed. Keys, task, shapes, dtypes, counter ranges, design validity and the generator state
+    are all checked before anything is copied."""
     targets = self._state_tensors()
     keys = set(targets) | {"generator", "task"}
     if set(state) != keys:
@@ -476,6 +482,7 @@ class CoDesignEnv:
         raise ValueError(
           f"env state {k!r} is {state[k].dtype} {list(state[k].shape)}, this env needs {t.dtype} {list(t.shape)}"
         )
+    self._check_state_values(state)
     generator = torch.Generator(device=self.device)
     generator.set_state(state["generator"])  # raises on a state of another generator kind
     with self._on_stream():
@@ -483,6 +490,22 @@ class CoDesignEnv:
         t.copy_(state[k])
       self._generator.set_state(state["generator"])
       self._observe()
+
+  def _check_state_values(self, state: dict[str, torch.Tensor | str]) -> None:
+    """ValueError naming the first counter out of its range, or an invalid design (host sync: loading only)."""
+    spec = self.spec
+    ranges = {
+      "stage": (STAGE_TOPOLOGY, STAGE_CONTROL),
+      "topology_steps": (0, spec.num_topology_steps),
+      "control_steps": (0, spec.max_control_steps),
+      "episode_length": (0, spec.num_topology_steps + 1 + spec.max_control_steps),
+    }
+    for k, (lo, hi) in ranges.items():
+      bad = (state[k] < lo) | (state[k] > hi)
+      if bad.any():
+        w = int(torch.nonzero(bad)[0])
+        raise ValueError(f"env state {k!r} of world {w} is {int(state[k][w])}, outside [{lo}, {hi}]")
+    self.space.check_valid(DesignState(state["slot_active"], state["latent"], state["birth"], state["next_birth"]))
 
   # -------------------------------------------------------------------------------- internals
   def _assign_design(self, state) -> None:

@@ -332,6 +332,14 @@ def test_load_state_dict_checks_before_it_copies():
     env.load_state_dict({k: v for k, v in fresh.items() if k != "generator"})
   with pytest.raises(RuntimeError):
     env.load_state_dict({**fresh, "generator": torch.zeros(3, dtype=torch.uint8)})
+  with pytest.raises(ValueError, match="env state 'stage' of world 1 is 3, outside \\[0, 2\\]"):
+    env.load_state_dict({**fresh, "stage": torch.tensor([0, 3])})
+  with pytest.raises(ValueError, match="env state 'control_steps' of world 0 is 1001, outside \\[0, 1000\\]"):
+    env.load_state_dict({**fresh, "control_steps": torch.tensor([1001, 0])})
+  orphan = fresh["slot_active"].clone()
+  orphan[0, 0] = False
+  with pytest.raises(ValueError, match="invalid design in worlds \\[0\\]: root inactive"):
+    env.load_state_dict({**fresh, "slot_active": orphan})
   after = env.state_dict()
   assert all(torch.equal(v, after[k]) for k, v in before.items() if isinstance(v, torch.Tensor))
 
