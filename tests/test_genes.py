@@ -123,7 +123,7 @@ def test_no_anchor_is_judged_before_the_warmup_episodes():
     torch.testing.assert_close(pool.probs, torch.full((5,), 0.2) if epoch < 2 else torch.eye(5)[4])
     assert not torch.allclose(pool.genes, genes)
   assert pool.alive.tolist() == [False, False, False, False, True]  # most hits tie; gene 4 has the best q (6.5)
-  with pytest.raises(ValueError, match="warmup_episodes must be >= 0, got -1"):
+  with pytest.raises(ValueError, match="warmup_episodes must be None or >= 0, got -1"):
     MorphogeneConfig(warmup_episodes=-1)
   with pytest.raises(ValueError, match="resolved warmup_episodes"):
     MorphogenePool(genes, MorphogeneConfig(num_genes=5, warmup_episodes=None))

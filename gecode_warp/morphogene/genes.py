@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import _GENE_RULES, _POSITIVE, _check
+from ..config import _GENE_RULES, _NON_NEGATIVE, _POSITIVE, _check, _optional
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -39,7 +39,7 @@ class MorphogeneConfig:
   warmup_episodes: int | None = None
 
   def __post_init__(self):
-    _check(self, **_GENE_RULES, temperature=_POSITIVE, warmup_episodes=(lambda v: v is None or v >= 0, ">= 0"))
+    _check(self, **_GENE_RULES, temperature=_POSITIVE, warmup_episodes=_optional(_NON_NEGATIVE))
 
 
 class AdaConcat(nn.Module):
