@@ -6,7 +6,8 @@
 #   bash bench/gpu_evidence.sh update    train throughput with each matmul precision (and bf16 autocast) and row
 #                                        layout, the env step's device time by kernel against the raw physics, then
 #                                        where the PPO update's time goes (minibatch steps by stage and precision)
-#   bash bench/gpu_evidence.sh core      tests, then update (one 10-min call on a fresh machine, if the tests take <4 min)
+#   bash bench/gpu_evidence.sh core      the train variants, the tests, then the profiles (what a 10-min call cuts short
+#                                        is the profiles)
 #   bash bench/gpu_evidence.sh compile   train throughput with the update's networks compiled (--ppo.compile) and
 #                                        eager, rows packed, TF32 and bf16
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
@@ -32,9 +33,11 @@ env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
     --out "$OUT/$1" ${5:-}
 }
 sync_crawler() { run sync_graph 90 python3 bench/sync_check.py --tasks crawler --num-worlds 4096 --warmup 20 --steps 200 --step-graph; }
-update() {  # the end-to-end variants first: a call cut short still brings back what decides the defaults
+variants() {
   run train_variants 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
     --step-graph --update-modes graphs --matmul highest high bf16 --rows padded packed
+}
+profiles() {
   run env_profile 90 python3 bench/env_profile.py --tasks crawler walker-hard --num-worlds 4096
   run update 150 python3 bench/update_profile.py --task crawler --num-worlds 4096
 }
@@ -57,10 +60,12 @@ case $mode in
     env_sweep env_graph 200 "crawler walker-hard" "1024 4096 8192" --step-graph
     train ;;
   update)
-    update ;;
+    variants
+    profiles ;;
   core)
+    variants
     tests
-    update ;;
+    profiles ;;
   compile)
     run train_compile 300 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 2 --epochs 2 \
       --step-graph --update-modes graphs --matmul high bf16 --rows packed --compile eager compiled ;;
