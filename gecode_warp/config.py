@@ -28,6 +28,7 @@ _GENE_RULES: dict[str, _Rule] = {
   "eta": (lambda v: 0 < v <= 1, "in (0, 1]"),
   "min_hits": _NON_NEGATIVE,
   "top_n": _COUNT,
+  "temperature": _POSITIVE,
 }
 
 
@@ -109,12 +110,17 @@ class GeCodeConfig:
   tau_sim: float = _help("cosine similarity threshold of a hit", default=0.4)
   lambda_hit: float = _help("proximity reward of a hit", default=1000.0)
   eta: float = _help("Morphogene update rate", default=0.1)
-  min_hits: int = _help("minimum hits per epoch to keep an anchor (H_min)", default=5)
-  top_n: int = _help("returns averaged for the sampling distribution (N_top)", default=5)
-  elimination_warmup: int | None = _help(
-    "finished episodes before anchors are judged, i.e. eliminated and their sampling probabilities set from their"
-    " returns (default: one per parallel world over all ranks, since the worlds' first episodes all start together;"
-    " 0: from the first epoch)",
+  min_hits: int = _help("minimum hits per judgment window to keep an anchor (H_min)", default=5)
+  top_n: int = _help(
+    "best hit returns averaged into an anchor's score q (N_top; fewer if it has fewer hits: the paper keeps"
+    " N_top <= H_min)",
+    default=5,
+  )
+  temperature: float = _help("softmax temperature of the sampling distribution p = softmax(q / T)", default=1.0)
+  window_steps: int | None = _help(
+    "transitions of finished episodes per anchor judgment (move, eliminate, resample): the pool gathers episodes"
+    " over epochs until their lengths sum to this (default: one epoch's transitions over all ranks, the paper's"
+    " epoch of whole episodes; 0: every epoch in which an episode finished)",
     default=None,
   )
   gene2body: bool = _help("condition the design policy on the Morphogene", default=True)
@@ -123,7 +129,7 @@ class GeCodeConfig:
   gene_update: bool = _help("move and eliminate anchors every epoch", default=True)
 
   def __post_init__(self):
-    _check(self, **_GENE_RULES, elimination_warmup=_optional(_NON_NEGATIVE))
+    _check(self, **_GENE_RULES, window_steps=_optional(_NON_NEGATIVE))
 
 
 @dataclass(kw_only=True)

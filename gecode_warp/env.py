@@ -319,7 +319,8 @@ class CoDesignEnv:
       info: dict with "episode_done" [N] bool, "episode_return" [N] float32 and "episode_length"
         [N] int64 (valid where episode_done), "final_obs" (`EnvObs` of every world before the
         auto-reset; a buffer the env rewrites each step),
-        "design_committed" [N] bool (worlds whose attribute step committed a new body) and
+        "design_committed" [N] bool (worlds whose attribute step committed a new body), "non_finite"
+        [N] bool (the episode ended on a non-finite state or reward: terminated, reward 0) and
         "physics_overflow" [N] int32, mujoco_warp's `OverflowType` bitmask of the world's episode
         (non-zero: contacts or constraint rows beyond `nconmax`/`njmax` were dropped; mujoco_warp
         also prints a warning).
@@ -432,6 +433,7 @@ class CoDesignEnv:
       "episode_length": self.episode_length.clone(),
       "final_obs": self.final_obs,
       "design_committed": attribute,
+      "non_finite": (self._terminated32 == 2) & control,
       "physics_overflow": self.overflow.clone(),
     }
     self._reset_worlds(done)

@@ -78,7 +78,8 @@ def make_learner(env: CoDesignEnv, cfg: TrainConfig) -> BodyGenPPO:
     eta=g.eta,
     min_hits=g.min_hits,
     top_n=g.top_n,
-    warmup_episodes=g.elimination_warmup,
+    temperature=g.temperature,
+    window_steps=g.window_steps,
   )
   return GeCodePPO(
     env,
@@ -264,6 +265,7 @@ class Trainer:
     mean = lambda k: values.pop(k) / episodes if episodes else float("nan")  # noqa: E731
     ret, length, limbs = mean("return_sum"), mean("length_sum"), mean("limb_sum")
     overflows = int(values.pop("overflow_episodes"))
+    non_finite = int(values.pop("non_finite_episodes"))
     n_log = self.cfg.log_every
     losses = {k: v / n_log for k, v in values.items()}
     print(
@@ -271,7 +273,8 @@ class Trainer:
       f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {losses['policy_loss']:+.4f}"
       f" | value {losses['value_loss']:.4f}"
       + (f" | hits {losses['hit_rate']:.2f} | genes {losses['alive']:.0f}" if "hit_rate" in losses else "")
-      + (f" | {overflows} episodes overflowed the physics capacity" if overflows else ""),
+      + (f" | {overflows} episodes overflowed the physics capacity" if overflows else "")
+      + (f" | {non_finite} episodes ended on a non-finite state" if non_finite else ""),
       flush=True,
     )
     if isinstance(self.ppo, GeCodePPO):  # anchor trajectories (for PCA plots), sampling distribution, survivors
@@ -292,6 +295,7 @@ class Trainer:
       "episode/length": length,
       "design/limbs": limbs,
       "episode/physics_overflows": overflows,
+      "episode/non_finite": non_finite,
       "perf/steps_per_s": steps_per_s,
       **{f"loss/{k}": v for k, v in losses.items()},
     }.items():

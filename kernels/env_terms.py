@@ -138,7 +138,8 @@ def make_observation_kernel(spec, layout: RootLayout):
 
 
 def make_reward_kernel(spec, layout: RootLayout):
-  """Kernel writing reward [N] and terminated [N] int32 of control worlds (launch dim N) [8, 10].
+  """Kernel writing reward [N] and terminated [N] int32 of control worlds (launch dim N) [8, 10]: 1 ends by the
+  task's rule, 2 on a non-finite state or reward.
 
   Inputs: control [N] int32 (the world took a control step), root_x_before [N], cube_before
   [N, 2] (Pusher cube slides), qpos [N, nq], qvel [N, nv], qacc [N, nv], h_ground [N], action [N, L] raw
@@ -193,7 +194,7 @@ def make_reward_kernel(spec, layout: RootLayout):
         if not (wp.isfinite(qvel[w, i]) and wp.isfinite(qacc[w, i])):
           finite = False
       if not finite:
-        terminated_out[w] = 1
+        terminated_out[w] = 2
         return
     n = num_limbs[w]
     cost = float(0.0)
@@ -212,7 +213,7 @@ def make_reward_kernel(spec, layout: RootLayout):
       reward = (qpos[w, 0] - root_x_before[w]) / dt
     reward -= cost
     if not wp.isfinite(reward):  # a non-finite motor command (or state of a task without the state check)
-      terminated_out[w] = 1
+      terminated_out[w] = 2
       return
     reward_out[w] = reward
     done = bool(False)

@@ -49,7 +49,7 @@ def test_help_lists_every_field(capsys):
     (["--ppo.minibatch", "20", "--ppo.batch", "10"], "PPOConfig.minibatch must be <= batch (10), got 20"),
     (["--gecode.lambda-hit", "inf"], "GeCodeConfig.lambda_hit must be >= 0, got inf"),
     (["--gecode.eta", "0"], "GeCodeConfig.eta must be in (0, 1], got 0.0"),
-    (["--gecode.elimination-warmup=-1"], "GeCodeConfig.elimination_warmup must be None or >= 0, got -1"),
+    (["--gecode.window-steps=-1"], "GeCodeConfig.window_steps must be None or >= 0, got -1"),
   ],
 )
 def test_out_of_range_values_are_usage_errors(capsys, argv, message):

@@ -204,6 +204,7 @@ def test_bounds_truncation_and_isolation():
   _, reward, terminated, truncated, info = env.step(zeros(env))
   assert terminated.tolist() == [False, True, True, False]
   assert truncated.tolist() == [False, False, False, True]
+  assert not info["non_finite"].any()  # ended by the task's bounds
   assert info["episode_length"][3].item() == 1006
   assert env.stage.tolist() == [2, 0, 0, 0] and env.control_steps[0].item() == 1
 
@@ -219,6 +220,7 @@ def test_non_finite_state_terminates_only_its_world():
   _, reward, terminated, _, info = env.step(zeros(env))
   _, reward_twin, *_ = twin.step(zeros(twin))
   assert terminated.tolist() == [False, True, False] and reward[1].item() == 0.0
+  assert info["non_finite"].tolist() == [False, True, False]
   for w in (0, 2):
     assert torch.equal(env.qpos[w], twin.qpos[w]) and reward[w] == reward_twin[w]
   assert torch.isfinite(env.qpos).all() and env.stage[1].item() == 0
@@ -236,6 +238,7 @@ def test_non_finite_control_terminates_only_its_world():
   _, reward, terminated, _, info = env.step(zeros(env, control=bad))
   _, reward_twin, *_ = twin.step(zeros(twin, control=control))
   assert terminated.tolist() == [False, True, False] and reward[1].item() == 0.0 and info["episode_done"][1]
+  assert info["non_finite"].tolist() == [False, True, False]
   assert torch.isfinite(info["episode_return"]).all()
   for w in (0, 2):
     assert torch.equal(env.qpos[w], twin.qpos[w]) and reward[w] == reward_twin[w]

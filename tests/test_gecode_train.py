@@ -143,7 +143,7 @@ def test_gecode_rollout_and_gene_update_make_no_host_round_trip(encoder):
 
   env = CoDesignEnv("cheetah", 6)
   ppo = GeCodePPO(env, PPOConfig(batch=60, minibatch=32, passes=1), load_encoder(encoder), MorphogeneConfig(min_hits=1))
-  assert ppo.gene_cfg.warmup_episodes == ppo.pool.cfg.warmup_episodes == 6  # one episode per world
+  assert ppo.gene_cfg.window_steps == ppo.pool.cfg.window_steps == 60  # one epoch: horizon 10 x 6 worlds
   env.reset()
   ppo.collect()  # a warm-up epoch
   ppo.update(ppo.build_batch())

@@ -48,7 +48,7 @@ def test_proximity_reward_threshold():
 
 
 def test_update_beta_elimination_and_sampling():
-  cfg = MorphogeneConfig(num_genes=3, min_hits=2, top_n=2, eta=0.1, warmup_episodes=0)
+  cfg = MorphogeneConfig(num_genes=3, min_hits=2, top_n=2, eta=0.1, window_steps=0)
   genes = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
   pool = MorphogenePool(genes, cfg)
   # gene 0: hits with returns 10, 4 (codes near (1,0)); gene 1: hits 20, 2, 1; gene 2: one hit only
@@ -58,7 +58,8 @@ def test_update_beta_elimination_and_sampling():
   valid = torch.ones(7, dtype=torch.bool)
   hit = proximity_hit(z, genes[gi], cfg)
   assert hit.tolist() == [True] * 6 + [False]
-  out = pool.update(gi, z, ret, hit, valid)
+  out = pool.update(gi, z, ret, torch.full((7,), 30), hit, valid)
+  assert out["judged"].item()
   assert out["hits"].tolist() == [2, 3, 1]
   # global best is gene 2's single hit (R 50); beta_0 = min(1, (50 - 10) / 50) = 0.8, beta_1 = (50 - 20) / 50 = 0.6
   torch.testing.assert_close(out["beta"], torch.tensor([0.8, 0.6, 0.0]))
@@ -77,6 +78,7 @@ def test_update_beta_elimination_and_sampling():
     torch.tensor([2, 0]),
     torch.tensor([[-1.0, 0.0], [0.0, -1.0]]),
     torch.tensor([1.0, 1.0]),
+    torch.tensor([30, 30]),
     torch.tensor([True, False]),
     torch.ones(2, dtype=torch.bool),
   )
@@ -87,43 +89,57 @@ def test_update_beta_elimination_and_sampling():
 def test_hit_sets_are_the_episodes_own_hits():
   """K_i holds the episodes judged hits against the gene that conditioned them, not against where the anchor is now:
   an episode of anchor 1 whose code is orthogonal to it counts, one whose code equals it but missed does not."""
-  cfg = MorphogeneConfig(num_genes=2, min_hits=1, top_n=1, warmup_episodes=0)
+  cfg = MorphogeneConfig(num_genes=2, min_hits=1, top_n=1, window_steps=0)
   pool = MorphogenePool(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), cfg)
   codes = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
   hit = torch.tensor([True, False])
-  out = pool.update(torch.tensor([1, 1]), codes, torch.tensor([3.0, 9.0]), hit, torch.ones(2, dtype=torch.bool))
+  lengths, valid = torch.tensor([30, 30]), torch.ones(2, dtype=torch.bool)
+  out = pool.update(torch.tensor([1, 1]), codes, torch.tensor([3.0, 9.0]), lengths, hit, valid)
   assert out["hits"].tolist() == [0, 1] and out["q"].tolist() == [0.0, 3.0]
   torch.testing.assert_close(pool.genes[1], torch.tensor([0.1, 0.9]))  # moved towards the hit's code
 
 
 def test_an_epoch_without_finished_episodes_changes_nothing():
-  cfg = MorphogeneConfig(num_genes=3, warmup_episodes=0)
+  cfg = MorphogeneConfig(num_genes=3, window_steps=0)
   pool = MorphogenePool(torch.eye(3)[:, :2] + 0.1, cfg)
   before = {k: v.clone() for k, v in pool.state_dict().items()}
   none = torch.zeros(4, dtype=torch.bool)
-  pool.update(torch.zeros(4, dtype=torch.long), torch.ones(4, 2), torch.ones(4), ~none, none)
+  pool.update(torch.zeros(4, dtype=torch.long), torch.ones(4, 2), torch.ones(4), torch.full((4,), 30), ~none, none)
   for k, v in pool.state_dict().items():
     assert torch.equal(v, before[k])
 
 
-def test_no_anchor_is_judged_before_the_warmup_episodes():
-  """Five anchors, 10 finished episodes per epoch, 2 hits per anchor (< H_min 5): all kept and sampled uniformly
-  (while their positions move) as long as fewer than 25 episodes have finished, judged (all but the best-ranked
-  eliminated, p on the survivor) in the epoch that reaches 25."""
-  cfg = MorphogeneConfig(num_genes=5, min_hits=5, warmup_episodes=25)
+def test_anchors_are_judged_once_the_window_holds_its_transitions():
+  """Five anchors, 10 finished 30-step episodes per epoch, 2 hits per anchor each: an epoch alone has too few hits for
+  H_min 5, so a per-epoch judgment would eliminate all anchors but one. A 900-step window gathers three epochs: then
+  the anchors move once, with their window's best hits, all six-hit anchors are kept, p is set from their top returns,
+  and the next window starts empty."""
+  cfg = MorphogeneConfig(num_genes=5, min_hits=5, top_n=2, window_steps=900)
   genes = torch.eye(5)
   pool = MorphogenePool(genes, cfg)
   gi = torch.arange(10) % 5
-  codes, valid = genes[gi], torch.ones(10, dtype=torch.bool)
-  returns = torch.arange(10.0)
+  lengths, valid = torch.full((10,), 30), torch.ones(10, dtype=torch.bool)
   for epoch in range(3):
-    out = pool.update(gi, codes + 0.1, returns, valid, valid)
-    assert out["hits"].tolist() == [2] * 5 and pool.finished.item() == 10 * (epoch + 1)
-    assert out["eliminated"].sum().item() == (4 if epoch == 2 else 0)
-    torch.testing.assert_close(pool.probs, torch.full((5,), 0.2) if epoch < 2 else torch.eye(5)[4])
-    assert not torch.allclose(pool.genes, genes)
-  assert pool.alive.tolist() == [False, False, False, False, True]  # most hits tie; gene 4 has the best q (6.5)
-  with pytest.raises(ValueError, match="warmup_episodes must be None or >= 0, got -1"):
-    MorphogeneConfig(warmup_episodes=-1)
-  with pytest.raises(ValueError, match="resolved warmup_episodes"):
-    MorphogenePool(genes, MorphogeneConfig(num_genes=5, warmup_episodes=None))
+    returns = torch.arange(10.0) + 10 * epoch  # anchor a: returns a + 10 e and a + 5 + 10 e
+    out = pool.update(gi, genes[gi] + 0.1 * epoch, returns, lengths, valid, valid)
+    assert out["hits"].tolist() == [2 * (epoch + 1)] * 5 and out["judged"].item() == (epoch == 2)
+    if epoch < 2:
+      assert pool.window_steps.item() == 300 * (epoch + 1)
+      torch.testing.assert_close(pool.genes, genes)
+      torch.testing.assert_close(pool.probs, torch.full((5,), 0.2))
+  assert out["eliminated"].sum().item() == 0 and pool.alive.all()
+  # q_a = mean of the two best returns, a + 25 and a + 20; every anchor's local best is its epoch-2 hit a + 25 at
+  # code e_a + 0.2, the global best anchor 4's (R 29): beta_a = (29 - (a + 25)) / 29
+  q = torch.arange(5.0) + 22.5
+  torch.testing.assert_close(out["q"], q)
+  torch.testing.assert_close(pool.probs, torch.softmax(q, 0))
+  beta = (29 - (torch.arange(5.0) + 25)) / 29
+  torch.testing.assert_close(out["beta"], beta)
+  target = (1 - beta[:, None]) * (genes + 0.2) + beta[:, None] * (genes[4] + 0.2)
+  torch.testing.assert_close(pool.genes, 0.9 * genes + 0.1 * target)
+  assert pool.window_steps.item() == 0 and pool.window_hits.sum().item() == 0
+  assert torch.isinf(pool.best_return).all() and torch.isinf(pool.top_returns).all()
+  with pytest.raises(ValueError, match="window_steps must be None or >= 0, got -1"):
+    MorphogeneConfig(window_steps=-1)
+  with pytest.raises(ValueError, match="resolved window_steps"):
+    MorphogenePool(genes, MorphogeneConfig(num_genes=5, window_steps=None))

@@ -11,7 +11,7 @@ def test_running_moments_match_numpy_over_batches_and_ignore_masked_rows():
   x = torch.randn(50, 3) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([0.0, 3.0, -2.0])
   assert torch.equal(norm(x), x)  # identity until the first update
   keep = torch.rand(50) > 0.3
-  garbage = torch.where(keep[:, None], x, 1e6)
+  garbage = torch.where(keep[:, None], x, float("nan"))  # masked rows may hold anything
   norm.update(garbage[:20], keep[:20])
   norm.update(garbage[20:], keep[20:])
   ref = x[keep].double().numpy()

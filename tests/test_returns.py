@@ -10,7 +10,8 @@ def test_gae_bootstraps_truncation_not_termination():
   # one world: control steps t=0,1 then terminated at t=1; t=2 control, truncated at t=2
   reward = torch.tensor([[1.0], [2.0], [3.0]])
   value = torch.tensor([[0.5], [0.25], [1.0]])
-  next_value = torch.tensor([[0.25], [7.0], [4.0]])  # V(s1); V(final) of the terminated; V(final) of the truncated
+  # V(s1); V(final) of the terminated, never read (NaN after a non-finite state); V(final) of the truncated
+  next_value = torch.tensor([[0.25], [float("nan")], [4.0]])
   terminated = torch.tensor([[False], [True], [False]])
   done = torch.tensor([[False], [True], [True]])
   adv, target = control_gae(reward, value, next_value, terminated, done, g, lam)
@@ -115,3 +116,33 @@ def test_control_gae_never_reads_design_state_values():
   rows = control[:H]
   for clean, dirty in zip(*outputs, strict=True):
     torch.testing.assert_close(dirty[rows], clean[rows], rtol=0, atol=1e-4)
+
+
+def test_a_non_finite_physics_state_leaves_the_batch_finite():
+  """Mid-rollout, every control world's state turns NaN: the env ends those episodes (reward 0, counted as
+  non-finite), their NaN final observations are never bootstrapped, and the batch and the update stay finite."""
+  from gecode_warp.config import PPOConfig
+  from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
+  from gecode_warp.ppo.bodygen import BodyGenPPO
+
+  env = CoDesignEnv("cheetah", 4, seed=5)
+  ppo = BodyGenPPO(env, PPOConfig(batch=40, minibatch=8, passes=1))
+  env.reset()
+  step, calls = env.step, []
+
+  def poisoned(actions):
+    calls.append(None)
+    if len(calls) == 8:  # worlds are in their control stage from step 7
+      env.qvel.copy_(torch.where((env.stage == STAGE_CONTROL)[:, None], float("nan"), env.qvel))
+    return step(actions)
+
+  env.step = poisoned
+  stats = ppo.collect()
+  assert stats["non_finite_episodes"].item() == 4 and stats["episodes"].item() == 4
+  assert not torch.isfinite(ppo.store["final_rows"]).all()  # the NaN final observations are in the store
+  batch = ppo.build_batch()
+  assert torch.isfinite(batch.advantage[batch.valid]).all() and torch.isfinite(batch.target[batch.valid]).all()
+  assert torch.isfinite(ppo.control_scale.std) and torch.isfinite(ppo.obs_norm.mean).all()
+  losses = ppo.update(batch)
+  assert all(torch.isfinite(v) for v in losses.values())
+  assert all(torch.isfinite(p).all() for p in ppo.policy.parameters())

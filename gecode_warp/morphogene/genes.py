@@ -14,19 +14,21 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..config import _GENE_RULES, _NON_NEGATIVE, _POSITIVE, _check, _optional
+from ..config import _GENE_RULES, _NON_NEGATIVE, _check, _optional
 
 
 @dataclass(frozen=True, kw_only=True)
 class MorphogeneConfig:
   """GeCode's co-design hyper-parameters [13.6].
 
-  `warmup_episodes`: finished episodes (cumulative) the pool must have seen before it judges anchors, that is
-  eliminates them and sets their sampling distribution from their returns (until then p stays uniform over the
-  anchors, which still move). The paper's sequential samplers finish many episodes in every epoch; N parallel worlds
-  start theirs together, so their first epochs finish only a few, the shortest, episodes, whose hit counts would
-  eliminate all anchors but one at once, and whose returns would concentrate p on one anchor as surely. `GeCodePPO`
-  resolves None to the number of parallel worlds; 0 judges from the first epoch (the paper's rule).
+  `window_steps`: transitions of finished episodes the pool gathers per judgment. The paper updates after every
+  epoch, and its sampler fills an epoch with whole episodes, about a batch of transitions. N parallel worlds with a
+  short horizon finish a varying number of episodes per epoch (a few, the shortest, in their first epochs, all
+  starting together; a handful in some later ones), too few for H_min hits, and such an epoch would eliminate all
+  anchors but one. So the pool gathers the finished episodes' hits and returns until their lengths sum to
+  `window_steps`, then moves, eliminates and resamples its anchors from them (the paper's epoch) and starts a new
+  window. `GeCodePPO` resolves None to one epoch's transitions over all ranks; 0 judges every epoch in which an
+  episode finished.
   """
 
   num_genes: int = 5
@@ -36,10 +38,10 @@ class MorphogeneConfig:
   min_hits: int = 5
   top_n: int = 5
   temperature: float = 1.0
-  warmup_episodes: int | None = None
+  window_steps: int | None = None
 
   def __post_init__(self):
-    _check(self, **_GENE_RULES, temperature=_POSITIVE, warmup_episodes=_optional(_NON_NEGATIVE))
+    _check(self, **_GENE_RULES, window_steps=_optional(_NON_NEGATIVE))
 
 
 class AdaConcat(nn.Module):
@@ -91,23 +93,30 @@ def proximity_reward(codes: torch.Tensor, genes: torch.Tensor, cfg: MorphogeneCo
 
 
 class MorphogenePool(nn.Module):
-  """N_G Morphogene anchors with their sampling distribution (buffers: they checkpoint).
+  """N_G Morphogene anchors with their sampling distribution and the statistics of the open window (buffers: they
+  checkpoint).
 
-  Buffers: genes [N_G, g], alive [N_G] bool, probs [N_G] (0 for eliminated anchors), finished [] int64 (episodes
-  seen so far, for `cfg.warmup_episodes`).
+  Buffers: genes [N_G, g], alive [N_G] bool, probs [N_G] (0 for eliminated anchors); the window's steps [] int64
+  (lengths of its finished episodes, summed), hits [N_G] int64, best_return [N_G] and best_code [N_G, g] (each anchor's
+  best hit so far; -inf: none), top_returns [N_G, top_n] (its best hit returns, -inf padded).
   """
 
   def __init__(self, initial: torch.Tensor, cfg: MorphogeneConfig):
     super().__init__()
     if initial.dim() != 2 or initial.shape[0] != cfg.num_genes:
       raise ValueError(f"initial genes must be [{cfg.num_genes}, g], got {list(initial.shape)}")
-    if cfg.warmup_episodes is None:
-      raise ValueError("the pool needs a resolved warmup_episodes (GeCodePPO sets it to the number of worlds)")
+    if cfg.window_steps is None:
+      raise ValueError("the pool needs a resolved window_steps (GeCodePPO sets it to one epoch's transitions)")
     self.cfg = cfg
+    ng, dev = cfg.num_genes, initial.device
     self.register_buffer("genes", initial.clone().float())
-    self.register_buffer("alive", torch.ones(cfg.num_genes, dtype=torch.bool, device=initial.device))
-    self.register_buffer("probs", torch.full((cfg.num_genes,), 1.0 / cfg.num_genes, device=initial.device))
-    self.register_buffer("finished", torch.zeros((), dtype=torch.int64, device=initial.device))
+    self.register_buffer("alive", torch.ones(ng, dtype=torch.bool, device=dev))
+    self.register_buffer("probs", torch.full((ng,), 1.0 / ng, device=dev))
+    self.register_buffer("window_steps", torch.zeros((), dtype=torch.int64, device=dev))
+    self.register_buffer("window_hits", torch.zeros(ng, dtype=torch.int64, device=dev))
+    self.register_buffer("best_return", torch.full((ng,), -math.inf, device=dev))
+    self.register_buffer("best_code", torch.zeros_like(self.genes))
+    self.register_buffer("top_returns", torch.full((ng, cfg.top_n), -math.inf, device=dev))
 
   def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """[n] int64 anchor indices drawn from `probs` (Gumbel-max: no host sync)."""
@@ -119,54 +128,74 @@ class MorphogenePool(nn.Module):
     return int(self.probs.argmax())
 
   def update(
-    self, gene_index: torch.Tensor, codes: torch.Tensor, returns: torch.Tensor, hit: torch.Tensor, valid: torch.Tensor
+    self,
+    gene_index: torch.Tensor,
+    codes: torch.Tensor,
+    returns: torch.Tensor,
+    lengths: torch.Tensor,
+    hit: torch.Tensor,
+    valid: torch.Tensor,
   ) -> dict[str, torch.Tensor]:
-    """One epoch's update from its finished episodes [13.5], in place.
+    """Add one epoch's finished episodes to the window; when it holds `window_steps` transitions, judge [13.5] (in
+    place): move the anchors with hits, eliminate those with fewer than H_min, set p, and open a new window.
 
     Args:
       gene_index: [K] int64 anchor each episode was conditioned on.
       codes: [K, g] encoder codes of the episodes' final designs.
       returns: [K] task returns R (proximity bonus excluded).
+      lengths: [K] int64 episode lengths (design and control steps).
       hit: [K] bool, the episode's design was in its Morphogene's local region (`proximity_hit` against the gene
         that conditioned the episode, which the anchor may have left since); the hit set K_i of anchor i is its
-        hits, those of eliminated anchors ignored.
-      valid: [K] bool, the entries that are finished episodes of this epoch (none: nothing changes).
+        hits in the window, those of eliminated anchors ignored.
+      valid: [K] bool, the entries that are finished episodes of this epoch.
     Returns:
-      device tensors: hits [N_G], eliminated [N_G] bool, beta [N_G], q [N_G].
+      device tensors: judged [] bool, hits [N_G] (the window's, before a judgment resets them), eliminated [N_G]
+      bool, beta [N_G] and q [N_G] (0 unless judged).
     """
     cfg, genes = self.cfg, self.genes
     ng = cfg.num_genes
     hit = valid & hit & self.alive[gene_index]
     member = hit[None, :] & (gene_index[None, :] == torch.arange(ng, device=genes.device)[:, None])  # [N_G, K]
     scores = torch.where(member, returns[None, :].float(), -math.inf)
-    counts = member.sum(1)
+    self.window_hits += member.sum(1)
+    self.window_steps += torch.where(valid, lengths, 0).sum()
+    epoch_r, epoch_k = scores.max(1)
+    better = epoch_r > self.best_return
+    self.best_code.copy_(torch.where(better[:, None], codes[epoch_k].float(), self.best_code))
+    self.best_return.copy_(torch.maximum(epoch_r, self.best_return))
+    self.top_returns.copy_(torch.cat([self.top_returns, scores], 1).topk(cfg.top_n, dim=1).values)
+    judged = (self.window_steps > 0) & (self.window_steps >= cfg.window_steps)
+    counts, local_r, local_z = self.window_hits.clone(), self.best_return, self.best_code
     has = counts > 0
-    local_r, local_k = scores.max(1)
-    any_hit = has.any()
     glob_gene = torch.argmax(torch.where(has, local_r, -math.inf))
-    glob_r, glob_z = local_r[glob_gene], codes[local_k[glob_gene]]
-    beta = ((glob_r - local_r) / glob_r.abs().clamp_min(1.0)).clamp(max=1.0)
-    target = (1.0 - beta[:, None]) * codes[local_k] + beta[:, None] * glob_z[None, :]
+    glob_r, glob_z = local_r[glob_gene], local_z[glob_gene]
+    beta = torch.where(has, ((glob_r - local_r) / glob_r.abs().clamp_min(1.0)).clamp(max=1.0), 0.0)
+    target = (1.0 - beta[:, None]) * local_z + beta[:, None] * glob_z[None, :]
     moved = (1.0 - cfg.eta) * genes + cfg.eta * target
-    genes.copy_(torch.where((has & any_hit)[:, None], moved, genes))
+    genes.copy_(torch.where((judged & has)[:, None], moved, genes))
     # q: mean of the top-N returns of each anchor's hits
-    k = min(cfg.top_n, scores.shape[1])
-    top = scores.topk(k, dim=1).values
-    finite = torch.isfinite(top)
-    q = torch.where(finite, top, 0.0).sum(1) / finite.sum(1).clamp_min(1)
+    finite = torch.isfinite(self.top_returns)
+    q = torch.where(finite, self.top_returns, 0.0).sum(1) / finite.sum(1).clamp_min(1)
     # eliminate anchors with fewer than H_min hits, never the last: keep the most hits (ties: higher q)
     keep = self.alive & (counts >= cfg.min_hits)
     most = torch.where(self.alive, counts, -1).max()
     best = torch.where(self.alive & (counts == most), q, -math.inf).argmax()
     fallback = torch.zeros_like(keep).scatter_(0, best.reshape(1), True)
-    keep = torch.where(keep.any(), keep, fallback)
-    # an epoch in which no episode finished carries no evidence, nor do those before `warmup_episodes`: the pool's
-    # survivors and sampling distribution stay
-    self.finished += valid.sum()
-    judged = valid.any() & (self.finished >= cfg.warmup_episodes)
-    keep = torch.where(judged, keep, self.alive)
+    keep = torch.where(judged, torch.where(keep.any(), keep, fallback), self.alive)
     eliminated = self.alive & ~keep
     logits = torch.where(keep, q / cfg.temperature, -math.inf)
     self.probs.copy_(torch.where(judged, torch.softmax(logits, 0), self.probs))
     self.alive.copy_(keep)
-    return {"hits": counts, "eliminated": eliminated, "beta": torch.where(has, beta, 0.0), "q": q}
+    # a judgment opens a new window
+    self.window_steps.copy_(torch.where(judged, 0, self.window_steps))
+    self.window_hits.copy_(torch.where(judged, 0, self.window_hits))
+    self.best_return.copy_(torch.where(judged, -math.inf, self.best_return))
+    self.top_returns.copy_(torch.where(judged, -math.inf, self.top_returns))
+    zero = torch.zeros_like(q)
+    return {
+      "judged": judged,
+      "hits": counts,
+      "eliminated": eliminated,
+      "beta": torch.where(judged, beta, zero),
+      "q": torch.where(judged, q, zero),
+    }

@@ -31,9 +31,10 @@ from .returns import DesignReturns, control_gae
 
 _STAGES = (0, 1, 2)
 _LOSSES = ("policy_loss", "value_loss", "entropy", "clip_fraction")
-EPISODE_STATS = ("episodes", "return_sum", "length_sum", "limb_sum", "overflow_episodes")
-"""Sums over the episodes that ended in a rollout (`collect`): count, returns, lengths, limb counts, and episodes
-whose physics overflowed its contact or constraint capacity (`info["physics_overflow"]`)."""
+EPISODE_STATS = ("episodes", "return_sum", "length_sum", "limb_sum", "overflow_episodes", "non_finite_episodes")
+"""Sums over the episodes that ended in a rollout (`collect`): count, returns, lengths, limb counts, episodes whose
+physics overflowed its contact or constraint capacity (`info["physics_overflow"]`), and episodes that ended on a
+non-finite state or reward (`info["non_finite"]`)."""
 
 
 @dataclass
@@ -221,6 +222,7 @@ class BodyGenPPO:
       stats["length_sum"] += (w * info["episode_length"].float()).sum()
       stats["limb_sum"] += (w * final.limb_valid.sum(1).float()).sum()
       stats["overflow_episodes"] += (w * (info["physics_overflow"] != 0).float()).sum()
+      stats["non_finite_episodes"] += info["non_finite"].float().sum()
     self._put_obs(self.horizon, obs)
     s["gene"][self.horizon].copy_(self.current_gene())
     return stats
@@ -398,8 +400,8 @@ def _step(optimiser: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float
 def _standardise(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
   """(x - mean) / std over the valid entries (others unchanged)."""
   w = valid.to(torch.float64)
-  xd = x.to(torch.float64)
+  xd = torch.where(valid, x.to(torch.float64), 0.0)  # entries left out may be non-finite
   n, s1, s2 = distributed.all_reduce_sum(torch.stack([w.sum(), (w * xd).sum(), (w * xd * xd).sum()]))  # all ranks
   mean = s1 / n.clamp_min(1.0)
   std = ((s2 - n * mean * mean).clamp_min(0.0) / (n - 1).clamp_min(1.0)).sqrt()
-  return torch.where(valid, (xd - mean) / (std + 1e-8), xd).to(x.dtype)
+  return torch.where(valid, ((xd - mean) / (std + 1e-8)).to(x.dtype), x)

@@ -7,8 +7,9 @@ eliminated meanwhile. The gene conditions the design and control stacks (and the
 AdaConcat. When a world commits its design, the frozen RAE encoder codes it, the episode's hit is
 judged against its own gene, and the proximity bonus lambda_hit * hit is added to the Monte-Carlo
 return of that episode's design states (not to control advantages). After every epoch the pool
-moves its anchors with the episodes that finished in it (hits, local/global best, adaptive beta,
-elimination, softmax sampling). All of it runs on the device without host synchronisation.
+gathers the episodes that finished in it; once they hold about an epoch of transitions (the paper's
+epoch of whole episodes) it moves its anchors with them (hits, local/global best, adaptive beta),
+eliminates and resamples. All of it runs on the device without host synchronisation.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ class GeCodePPO(BodyGenPPO):
   Args:
     env, cfg: as for `BodyGenPPO`.
     encoder: the frozen RAE encoder of the task (`load_encoder`).
-    genes: pool hyper-parameters (`warmup_episodes=None`: the number of parallel worlds over all ranks).
+    genes: pool hyper-parameters (`window_steps=None`: one epoch's transitions, horizon x worlds over all ranks).
     gene2body / gene2brain: condition the design / control stacks (ablations turn one off).
     direct_concat: Direct-Concat ablation instead of AdaConcat.
     update_genes: move and eliminate anchors each epoch (off: the `--no-gecode.gene-update` ablation).
@@ -59,8 +60,8 @@ class GeCodePPO(BodyGenPPO):
     code_dim = encoder.config.code_dim
     super().__init__(env, cfg, GeneConditioning(code_dim, stages=tuple(stages), direct=direct_concat))
     dev, n, H = env.device, env.num_worlds, self.horizon
-    if genes.warmup_episodes is None:  # one finished episode per parallel world, over all ranks
-      genes = dataclasses.replace(genes, warmup_episodes=n * distributed.world_size())
+    if genes.window_steps is None:  # the paper's epoch: about one batch of transitions, over all ranks
+      genes = dataclasses.replace(genes, window_steps=H * n * distributed.world_size())
     self.encoder, self.gene_cfg, self.update_genes = encoder, genes, update_genes
     self.generator = torch.Generator(device=dev).manual_seed(seed)
     initial = self.encode(env.space.random(genes.num_genes, self.generator))  # anchors from the latent space
@@ -74,6 +75,7 @@ class GeCodePPO(BodyGenPPO):
       "gene": torch.zeros(H, n, dtype=torch.int64, device=dev),
       "code": torch.zeros(H, n, code_dim, device=dev),
       "return": torch.zeros(H, n, device=dev),
+      "length": torch.zeros(H, n, dtype=torch.int64, device=dev),
       "done": torch.zeros(H, n, dtype=torch.bool, device=dev),
       "hit": torch.zeros(H, n, dtype=torch.bool, device=dev),
     }
@@ -99,6 +101,7 @@ class GeCodePPO(BodyGenPPO):
     ep["gene"][t].copy_(self.gene_of_world)
     ep["code"][t].copy_(self.code)
     ep["return"][t].copy_(info["episode_return"])
+    ep["length"][t].copy_(info["episode_length"])
     ep["done"][t].copy_(done)
     ep["hit"][t].copy_(self.hit)
     target = info["episode_return"] + self.gene_cfg.lambda_hit * self.hit
@@ -128,13 +131,15 @@ class GeCodePPO(BodyGenPPO):
     return sums
 
   def end_epoch(self) -> dict[str, torch.Tensor]:
-    """The Morphogene update from this epoch's finished episodes; device scalars/tensors for logging."""
+    """The Morphogene update with this epoch's finished episodes (`MorphogenePool.update`); device scalars for
+    logging."""
     ep = {k: distributed.gather_cat(v.flatten(0, 1)) for k, v in self.episodes.items()}  # every rank's episodes
     done = ep["done"]
     hit_rate = (ep["hit"] & done).sum() / done.sum().clamp_min(1)
     out = {"hit_rate": hit_rate}
     if self.update_genes:
-      stats = self.pool.update(ep["gene"], ep["code"], ep["return"], ep["hit"], done)
+      stats = self.pool.update(ep["gene"], ep["code"], ep["return"], ep["length"], ep["hit"], done)
+      out["judged"] = stats["judged"].float()
       out["eliminated"] = stats["eliminated"].sum().float()
     out["alive"] = self.pool.alive.sum().float()
     out["p_max"] = self.pool.probs.max()

@@ -31,6 +31,7 @@ class _RunningMoments(nn.Module):
     x = x.to(torch.float64)
     w = torch.ones(x.shape[0], dtype=torch.float64, device=x.device) if weight is None else weight.to(torch.float64)
     w = w.reshape((-1,) + (1,) * (x.dim() - 1))
+    x = torch.where(w > 0, x, 0.0)  # rows left out may be non-finite
     n = w.sum().reshape(1)
     sums = torch.cat([n, (w * x).sum(0).reshape(-1), (w * x * x).sum(0).reshape(-1)])
     sums = distributed.all_reduce_sum(sums)

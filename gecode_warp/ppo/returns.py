@@ -38,9 +38,9 @@ def control_gae(
     (advantage [T, N], target [T, N]). Rows of design states carry values too; callers use the
     control rows only (a done row cuts the recursion, so design rows never leak into them).
   """
-  not_term = (~terminated).to(value.dtype)
   not_done = (~done).to(value.dtype)
-  delta = reward + gamma * next_value * not_term - value
+  # where, not a product: a terminated row's V' is the value of its final observation, NaN after a non-finite state
+  delta = reward + gamma * torch.where(terminated, 0.0, next_value) - value
   advantage = torch.zeros_like(value)
   running = torch.zeros_like(value[0])
   for t in range(reward.shape[0] - 1, -1, -1):
