@@ -373,9 +373,9 @@ class CoDesignEnv:
     control = self.stage == STAGE_CONTROL
     topology = self.stage == STAGE_TOPOLOGY
     attribute = self.stage == STAGE_ATTRIBUTE
-    # control: rows -> motors, clipped; design-stage worlds get 0
+    # control: rows -> motors, clipped; design-stage worlds and padded rows (inactive slots' motors) get 0
     raw = actions.control.to(torch.float32)
-    self._action32.copy_(torch.where(control[:, None], raw, 0.0))
+    self._action32.copy_(torch.where(control[:, None] & self.obs.limb_valid, raw, 0.0))
     per_slot = self.space.rows_to_slots(self.design, self._action32)
     self.ctrl[:, self._act_ids] = per_slot[:, self._act_slots].clamp(-1.0, 1.0)
     self._x_before.copy_(self.qpos[:, 0])

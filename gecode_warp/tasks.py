@@ -113,6 +113,8 @@ class TaskSpec:
   max_pitch_deg: float | None = None
   """Planar family: terminate when |theta| >= this."""
   check_finite: bool = True
+  """The termination rule checks qpos, qvel and qacc for non-finite values (Swimmer's checks nothing [8.7]). A
+  non-finite state still ends the episode as a simulator failure [2], through its non-finite reward."""
   # reset [8]
   reset_qpos_noise: float
   reset_qvel_noise: float

@@ -151,8 +151,11 @@ def test_reward_equals_formula_and_noise_reset():
     cost = 1e-4 * torch.stack([(control[w, 1 : n[w]] ** 2).sum() / (n[w] - 1) for w in range(3)])
     expected = (env.qpos[:, 0] - x0) / 0.04 - cost
     torch.testing.assert_close(reward, expected, atol=1e-4, rtol=1e-5)
-    # the motors saw the clipped commands
+    # the motors saw the clipped commands, and inactive slots' motors none
     assert env.ctrl.abs().max() <= 1.0
+    for w in range(3):
+      active_motor = active[w, env._act_slots]
+      assert (env.ctrl[w, env._act_ids[~active_motor]] == 0).all() and (env.ctrl[w, env._act_ids] != 0).any()
 
 
 def test_pusher_reward():

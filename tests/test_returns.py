@@ -146,3 +146,27 @@ def test_a_non_finite_physics_state_leaves_the_batch_finite():
   losses = ppo.update(batch)
   assert all(torch.isfinite(v) for v in losses.values())
   assert all(torch.isfinite(p).all() for p in ppo.policy.parameters())
+
+
+def test_old_log_probs_are_the_policy_as_the_update_starts():
+  """Every batch's old log-probabilities are its actions' under the current policy and the just-updated normaliser
+  (each PPO ratio starts at 1), also for design states sampled epochs before their episode ended."""
+  from gecode_warp.config import PPOConfig
+  from gecode_warp.env import CoDesignEnv, EnvActions
+  from gecode_warp.ppo.bodygen import BodyGenPPO
+
+  env = CoDesignEnv("cheetah", 4, seed=2)
+  ppo = BodyGenPPO(env, PPOConfig(batch=24, minibatch=8, passes=1, policy_lr=1e-2))
+  env.reset()
+  designs = 0
+  for _ in range(6):
+    ppo.collect()
+    b = ppo.build_batch()
+    v = b.valid
+    actions = EnvActions(b.topology[v], b.attributes[v], b.control[v])
+    with torch.no_grad():
+      expected = ppo.policy.log_prob(ppo.obs_norm(b.rows[v]), b.index[v], b.valid_rows[v], b.stage[v], actions)
+    torch.testing.assert_close(b.log_prob[v], expected, rtol=1e-5, atol=1e-4)
+    designs += int((b.stage[v] < 2).sum())
+    ppo.update(b)
+  assert designs > 0  # design states were among them

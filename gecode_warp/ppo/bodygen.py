@@ -3,8 +3,9 @@
 Rollouts run `horizon` steps of all N worlds with no host synchronisation. Control states train on
 GAE; design states wait on the device (`DesignReturns`) until their episode ends and train in the
 epoch their Monte-Carlo return becomes known [12.4]. The update follows [12.3-12.5]: the
-observation normaliser is updated once per epoch with the batch's rows, values are recomputed,
-return trackers scale the targets, advantages are standardised per kind, and each of the passes
+observation normaliser is updated once per epoch with the batch's rows, values and the old
+log-probabilities are recomputed under it, return trackers scale the targets, advantages are
+standardised per kind, and each of the passes
 shuffles the batch, orders it by stage and takes one critic and one actor step per minibatch.
 The only host transfer of an update is one [3] tensor of per-stage state counts, from which every
 minibatch's stage slices follow (with `pack_rows`, one [4] tensor: the counts and the most valid rows
@@ -23,7 +24,7 @@ import torch
 
 from .. import distributed
 from ..config import PPOConfig
-from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, CoDesignEnv, EnvActions
+from ..env import STAGE_ATTRIBUTE, STAGE_CONTROL, STAGE_TOPOLOGY, CoDesignEnv, EnvActions
 from ..policies import BodyGenCritic, BodyGenPolicy, GeneConditioning
 from .minibatch_graphs import MinibatchGraphs, Parts
 from .normalizer import ObservationNorm, ReturnScale
@@ -109,7 +110,6 @@ class BodyGenPPO:
       "topology": z((H, n, L), i64),
       "attributes": z((H, n, L, 5), f32),
       "control": z((H, n, L), f32),
-      "log_prob": z((H, n), f32),
       "reward": z((H, n), f32),
       "terminated": z((H, n), b),
       "done": z((H, n), b),
@@ -123,7 +123,6 @@ class BodyGenPPO:
       "topology": ((L,), i64),
       "attributes": ((L, 5), f32),
       "control": ((L,), f32),
-      "log_prob": ((), f32),
     }
     design_steps = spec.num_topology_steps + spec.num_attribute_steps
     # a world finishes at most ceil(H / (design steps + 1)) episodes per rollout, plus the running one
@@ -184,11 +183,10 @@ class BodyGenPPO:
       self._put_obs(t, obs)
       gene = self.current_gene()
       s["gene"][t].copy_(gene)
-      actions, log_prob = self.act(obs, gene=gene)
+      actions, _ = self.act(obs, gene=gene)
       s["topology"][t].copy_(actions.topology)
       s["attributes"][t].copy_(actions.attributes)
       s["control"][t].copy_(actions.control)
-      s["log_prob"][t].copy_(log_prob)
       designing = obs.stage < STAGE_CONTROL
       step = torch.where(obs.stage == STAGE_ATTRIBUTE, env.spec.num_topology_steps, env.topology_steps)
       self.design.record(
@@ -202,7 +200,6 @@ class BodyGenPPO:
           "topology": actions.topology,
           "attributes": actions.attributes,
           "control": actions.control,
-          "log_prob": log_prob,
           "gene": gene,
         },
       )
@@ -273,6 +270,8 @@ class BodyGenPPO:
     design_target = self.design_scale.scale(design_target)
     adv = _standardise(adv, control_valid)
     design_adv = _standardise(design_adv, design_valid)
+    rollout = {k: now(k) for k in ("rows", "index", "valid_rows", "gene")} | {"control": flat("control")}
+    log_prob = self._old_log_probs(rollout, ready)
     return Batch(
       rows=torch.cat([now("rows"), ready["rows"]]),
       valid_rows=torch.cat([now("valid_rows"), ready["valid_rows"]]),
@@ -282,11 +281,28 @@ class BodyGenPPO:
       topology=torch.cat([flat("topology"), ready["topology"]]),
       attributes=torch.cat([flat("attributes"), ready["attributes"]]),
       control=torch.cat([flat("control"), ready["control"]]),
-      log_prob=torch.cat([flat("log_prob"), ready["log_prob"]]),
+      log_prob=log_prob,
       advantage=torch.cat([adv, design_adv]),
       target=torch.cat([target, design_target]),
       valid=torch.cat([control_valid, design_valid]),
     )
+
+  def _old_log_probs(self, rollout: dict[str, torch.Tensor], ready: dict[str, torch.Tensor]) -> torch.Tensor:
+    """[M] PPO's old log-probabilities of the batch's actions: under the policy as the update starts, on the rows as
+    the updated normaliser reads them (as BodyGen recomputes them there), so every ratio starts at 1, that of a
+    design state whose episode ran on for epochs included. The control stack runs on the rollout's states (only its
+    control states train), both design stacks on the ready design states, each taking its own stage's."""
+
+    def stage_log_prob(stage: int, states: dict[str, torch.Tensor], action: str) -> torch.Tensor:
+      rows = self.obs_norm(states["rows"])
+      args = (rows, states["index"], states["valid_rows"], states[action], self._g(states["gene"]))
+      return self.policy.stage_log_prob(stage, *args)[0]
+
+    with torch.no_grad(), self.autocast():
+      control = stage_log_prob(STAGE_CONTROL, rollout, "control")
+      topology = stage_log_prob(STAGE_TOPOLOGY, ready, "topology")
+      attribute = stage_log_prob(STAGE_ATTRIBUTE, ready, "attributes")
+    return torch.cat([control, torch.where(ready["stage"] == STAGE_TOPOLOGY, topology, attribute)]).float()
 
   def update(self, batch: Batch) -> dict[str, torch.Tensor]:
     """`passes` passes of stage-ordered minibatches; returns device scalars (mean losses)."""
