@@ -278,14 +278,19 @@ class Trainer:
       flush=True,
     )
     if isinstance(self.ppo, GeCodePPO):  # anchor trajectories (for PCA plots), sampling distribution, survivors
-      pool = self.ppo.pool
+      pool, diagnostics = self.ppo.pool, self.ppo.adaconcat_diagnostics()
+      parts = [pool.genes.flatten(), pool.probs, pool.alive.float(), *(v.reshape(1) for v in diagnostics.values())]
+      host = torch.cat(parts).cpu()  # one transfer
+      ng, g = pool.genes.shape
       record = {
         "epoch": self.epoch,
         "interactions": self.interactions,
-        "genes": pool.genes.cpu().tolist(),
-        "p": pool.probs.cpu().tolist(),
-        "alive": pool.alive.cpu().tolist(),
-        "adaconcat": self.ppo.adaconcat_diagnostics(),
+        "genes": host[: ng * g].view(ng, g).tolist(),
+        "p": host[ng * g : ng * (g + 1)].tolist(),
+        "alive": host[ng * (g + 1) : ng * (g + 2)].bool().tolist(),
+        "adaconcat": {  # None: no current robot had two limbs
+          k: v if math.isfinite(v) else None for k, v in zip(diagnostics, host[ng * (g + 2) :].tolist(), strict=True)
+        },
       }
       with open(self.run_dir / "genes.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")

@@ -30,12 +30,14 @@ def test_adaconcat_equation_and_direct_ablation():
 
 
 def test_diagnostics():
-  cond = torch.tensor([[1.0, 0.0], [0.0, 1.0], [9.0, 9.0]])
-  gene = torch.tensor([1.0, 1.0])
-  d = adaconcat_diagnostics(cond, gene, torch.tensor([True, True, False]))
-  torch.testing.assert_close(d["d_limb"], torch.tensor(math.sqrt(2) / math.sqrt(2)))
-  torch.testing.assert_close(d["d_mod"], torch.tensor(1.0 / math.sqrt(2)))
-  torch.testing.assert_close(d["r_between"], torch.tensor(1.0 / 2.0))  # ||(.5,-.5)||^2 * 2 / (1 + 1)
+  """Robot 0: limbs (1, 0) and (0, 1) of gene (1, 1), a padded row ignored; robot 1: three limbs of gene (2, 0)."""
+  cond = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [9.0, 9.0]], [[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]])
+  gene = torch.tensor([[1.0, 1.0], [2.0, 0.0]])
+  d = adaconcat_diagnostics(cond, gene, torch.tensor([[True, True, False], [True, True, True]]))
+  # robot 1: pair distances 2, 4, 2 over 3 pairs / |G| 2; distances to G 2, 0, 2; mu (2, 0): spread 8 of 20
+  torch.testing.assert_close(d["d_limb"], torch.tensor([math.sqrt(2) / math.sqrt(2), 8 / 3 / 2]))
+  torch.testing.assert_close(d["d_mod"], torch.tensor([1.0 / math.sqrt(2), 4 / 3 / 2]))
+  torch.testing.assert_close(d["r_between"], torch.tensor([1.0 / 2.0, 8 / 20]))  # ||(.5,-.5)||^2 * 2 / (1 + 1)
 
 
 def test_proximity_reward_threshold():

@@ -66,18 +66,20 @@ class AdaConcat(nn.Module):
 
 
 def adaconcat_diagnostics(cond: torch.Tensor, gene: torch.Tensor, valid: torch.Tensor) -> dict[str, torch.Tensor]:
-  """D_limb, D_mod and R_between of one robot's limb conditions [13.8].
+  """D_limb, D_mod and R_between [13.8] of R robots' limb conditions, each [R] (no host sync).
 
-  Args: cond [L, g] limb conditions, gene [g], valid [L] bool (N_L = valid.sum() >= 2).
+  Args: cond [R, L, g] limb conditions, gene [R, g] the Morphogene of each robot, valid [R, L] bool (each robot's
+  N_L = valid.sum(1) >= 2).
   """
-  c = cond[valid]
-  n = c.shape[0]
-  norm = gene.norm().clamp_min(1e-12)
-  pair = torch.cdist(c[None], c[None])[0]
-  d_limb = pair.triu(1).sum() * 2.0 / (n * (n - 1)) / norm
-  d_mod = (c - gene).norm(dim=-1).mean() / norm
-  mu = c.mean(0)
-  r_between = (c - mu).pow(2).sum() / c.pow(2).sum().clamp_min(1e-12)
+  w = valid.to(cond.dtype)
+  n = w.sum(1)
+  norm = gene.norm(dim=-1).clamp_min(1e-12)
+  pair = torch.cdist(cond, cond) * (w[:, :, None] * w[:, None, :])  # [R, L, L], valid pairs only
+  d_limb = pair.sum((1, 2)) / (n * (n - 1)) / norm  # each pair counted twice: sum_{i<j} * 2 / (N_L (N_L - 1))
+  d_mod = ((cond - gene[:, None]).norm(dim=-1) * w).sum(1) / n / norm
+  mu = (cond * w[..., None]).sum(1) / n[:, None]
+  spread = ((cond - mu[:, None]).pow(2).sum(-1) * w).sum(1)
+  r_between = spread / ((cond.pow(2).sum(-1) * w).sum(1)).clamp_min(1e-12)
   return {"d_limb": d_limb, "d_mod": d_mod, "r_between": r_between}
 
 

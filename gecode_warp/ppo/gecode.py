@@ -113,22 +113,22 @@ class GeCodePPO(BodyGenPPO):
     self.hit.copy_(self.hit & ~done)
     return target
 
-  def adaconcat_diagnostics(self, max_robots: int = 16) -> dict[str, float]:
-    """Mean D_limb, D_mod and R_between [13.8] of the control stack's conditions under the
-    most probable anchor, over up to `max_robots` current robots with >= 2 limbs (host values; logging)."""
+  def adaconcat_diagnostics(self, max_robots: int = 16) -> dict[str, torch.Tensor]:
+    """Mean D_limb, D_mod and R_between [13.8] of the control stack's conditions under the most probable anchor,
+    over up to `max_robots` current robots with >= 2 limbs (device scalars, NaN without such a robot; logging)."""
     stage = 2 if self.policy._conditioned[2] else 0
     if not self.policy._conditioned[stage]:
       return {}
     obs = self.env.obs
-    worlds = torch.nonzero(obs.limb_valid.sum(1) >= 2).flatten()[:max_robots].tolist()
-    gene = self.pool.genes[self.pool.probs.argmax()]
-    sums: dict[str, float] = {}
+    eligible = obs.limb_valid.sum(1) >= 2
+    worlds = torch.argsort((~eligible).to(torch.int8), stable=True)[:max_robots]  # eligible robots first
+    keep = eligible[worlds].float()
+    gene = self.pool.genes[self.pool.probs.argmax()].expand(worlds.shape[0], -1)
+    valid = obs.limb_valid[worlds] & eligible[worlds, None]
     with torch.no_grad():
-      for w in worlds:
-        cond = self.policy.ada[stage](gene[None], obs.limb_index[w : w + 1])[0]
-        for k, v in adaconcat_diagnostics(cond, gene, obs.limb_valid[w]).items():
-          sums[k] = sums.get(k, 0.0) + float(v) / len(worlds)
-    return sums
+      cond = self.policy.ada[stage](gene, obs.limb_index[worlds])
+      values = adaconcat_diagnostics(cond, gene, valid)
+    return {k: (torch.nan_to_num(v) * keep).sum() / keep.sum() for k, v in values.items()}
 
   def end_epoch(self) -> dict[str, torch.Tensor]:
     """The Morphogene update with this epoch's finished episodes (`MorphogenePool.update`); device scalars for
