@@ -87,7 +87,7 @@ def test_attribute_loss_counts_present_slots_only():
   vec_hat[0, 0, 0], vec_hat[0, 1, 5], vec_hat[1, 0, 11] = 1.0, 2.0, -3.0
   vec_hat.requires_grad_(True)
   loss = attribute_loss(vec_hat, vec, presence)
-  assert loss.item() == pytest.approx((1 + 4 + 9) / 3)
+  assert loss.item() == pytest.approx(((1 + 4) / 2 + 9 / 1) / 2)  # per morphology, then the batch mean
   loss.backward()
   assert (vec_hat.grad[~presence] == 0).all()
 

@@ -156,7 +156,7 @@ def test_old_log_probs_are_the_policy_as_the_update_starts():
   from gecode_warp.ppo.bodygen import BodyGenPPO
 
   env = CoDesignEnv("cheetah", 4, seed=2)
-  ppo = BodyGenPPO(env, PPOConfig(batch=24, minibatch=8, passes=1, policy_lr=1e-2))
+  ppo = BodyGenPPO(env, PPOConfig(batch=24, minibatch=8, passes=1))
   env.reset()
   designs = 0
   for _ in range(6):

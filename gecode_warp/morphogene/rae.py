@@ -144,13 +144,15 @@ class RAE(nn.Module):
 
 # ----------------------------------------------------------------------------------------- losses
 def attribute_loss(vec_hat: torch.Tensor, vec: torch.Tensor, presence: torch.Tensor) -> torch.Tensor:
-  """L_attr = ||chi (vec_hat - vec)||^2 / ||chi||_1 over a batch: squared error of present slots per present slot.
+  """L_attr = ||chi (vec_hat - vec)||^2 / ||chi||_1 of each morphology (squared error of its present slots per present
+  slot), averaged over the batch.
 
   Args:
-    vec_hat, vec: [N, S, 12]; presence: [N, S] bool (chi).
+    vec_hat, vec: [N, S, 12]; presence: [N, S] bool (chi; every morphology has its root).
   """
-  chi = presence[..., None].to(vec.dtype)
-  return ((vec_hat - vec).square() * chi).sum() / chi.sum().clamp_min(1.0)
+  chi = presence.to(vec.dtype)
+  per_morphology = ((vec_hat - vec).square().sum(-1) * chi).sum(1) / chi.sum(1).clamp_min(1.0)
+  return per_morphology.mean()
 
 
 def topology_contrastive_loss(unit: torch.Tensor, classes: torch.Tensor, tau: float) -> torch.Tensor:
