@@ -233,10 +233,9 @@ class RslRlVecEnv:
       "limb_index": [N, L] int64, "limb_depth": [N, L] int64, "stage": [N] int64, "slot_of_row":
       [N, L] int64, "slot_active": [N, S] bool}; no "critic" key, so rsl_rl's critic reads `obs`.
     extras["time_outs"]: [N] bool, truncated (the 1000th control step), for value bootstrapping.
-    extras["log"]: {"Episode/return", "Episode/length"}: 0-dim float32 tensors, the mean return and
-      length of the episodes that finished at the latest step where any did (held between such
-      steps, 0 before the first). rsl_rl 2.x deprecates extras["episode"] for extras["log"]; its own
-      "Mean reward" / "Mean episode length" come from rewards and dones and are the exact values.
+    No extras["log"]: rsl_rl's runner appends it every step and averages over the rollout, so it
+      would need the finished episodes' values (a data-dependent count, a host sync); the runner's
+      own "Mean reward" / "Mean episode length" come from rewards and dones and are exact.
   `step` runs no host round-trip (no `.item()`, no boolean indexing). Design steps count towards the
   episode length, so `max_episode_length` = 5 + 1 + 1000 steps and `episode_length_buf` is the env's
   own per-world step counter (copied in after each step; rsl_rl's `init_at_random_ep_len` may
@@ -257,8 +256,6 @@ class RslRlVecEnv:
     self.device = env.device
     self.cfg = spec
     self.episode_length_buf = torch.zeros(self.num_envs, dtype=torch.int64, device=self.device)
-    zero = torch.zeros((), dtype=torch.float32, device=self.device)
-    self._log = {"Episode/return": zero, "Episode/length": zero.clone()}
     self.reset()
 
   def get_observations(self) -> tuple[torch.Tensor, dict]:
@@ -284,16 +281,7 @@ class RslRlVecEnv:
     obs, reward, terminated, truncated, info = self.env.step(env_actions)
     self._pack(obs)
     self.episode_length_buf.copy_(self.env.episode_length)
-    done = info["episode_done"]
-    count = done.sum()
-    denom = count.clamp(min=1).to(torch.float32)
-    mean_return = torch.where(done, info["episode_return"], 0.0).sum() / denom
-    mean_length = torch.where(done, info["episode_length"].to(torch.float32), 0.0).sum() / denom
-    self._log = {
-      "Episode/return": torch.where(count > 0, mean_return, self._log["Episode/return"]),
-      "Episode/length": torch.where(count > 0, mean_length, self._log["Episode/length"]),
-    }
-    extras = {"observations": self._groups, "time_outs": truncated, "log": dict(self._log)}
+    extras = {"observations": self._groups, "time_outs": truncated}
     return self._obs, reward, (terminated | truncated).to(torch.int64), extras
 
   def _pack(self, obs: EnvObs) -> None:

@@ -260,34 +260,27 @@ def test_rsl_action_columns_drive_the_env():
   assert (extras["observations"]["stage"] == 2).all()
 
 
-def test_rsl_termination_dones_and_log():
+def test_rsl_termination_dones():
   env = RslRlVecEnv(CoDesignEnv(TASK, N, "cpu"))
   actions = torch.zeros(N, env.num_actions)
-  returns = torch.zeros(N)
   with torch.inference_mode():
     for t in range(1, MAX_STEPS + 1):
       obs, rewards, dones, extras = env.step(actions)
-      returns += rewards
       if dones.any():
         steps = t
         break
-      assert float(extras["log"]["Episode/return"]) == 0.0 and float(extras["log"]["Episode/length"]) == 0.0
     else:
       pytest.fail(f"no cheetah world terminated within {MAX_STEPS} zero-control steps")
   done = dones.bool()
   assert dones.dtype == torch.int64 and set(dones.tolist()) <= {0, 1}
   assert not extras["time_outs"].any()  # a termination, not a time-out
-  assert extras["log"]["Episode/length"].shape == () and float(extras["log"]["Episode/length"]) == steps
-  torch.testing.assert_close(extras["log"]["Episode/return"], returns[done].mean())
+  assert set(extras) == {"observations", "time_outs"}  # no per-step "log" means (see the class docstring)
   assert (env.episode_length_buf[done] == 0).all() and (env.episode_length_buf[~done] == steps).all()
   assert (extras["observations"]["stage"][done] == 0).all()
-  expected = steps  # log values are held until the next step where an episode ends
   with torch.inference_mode():
-    for s in range(steps + 1, steps + 4):
+    for _ in range(3):
       _, _, dones, extras = env.step(actions)
       assert not dones[done].any()  # the reset worlds are back in the design stage
-      expected = s if dones.any() else expected  # every world started its first episode at step 0
-      assert float(extras["log"]["Episode/length"]) == expected
 
 
 def test_rsl_truncation_is_a_time_out():
@@ -299,4 +292,4 @@ def test_rsl_truncation_is_a_time_out():
     assert not dones.any() and not extras["time_outs"].any()
   _, _, dones, extras = env.step(actions)
   assert (dones == 1).all() and extras["time_outs"].all()
-  assert (env.episode_length_buf == 0).all() and float(extras["log"]["Episode/length"]) == DESIGN_STEPS + 3
+  assert (env.episode_length_buf == 0).all()
