@@ -2,8 +2,10 @@
 
 Reads what `python -m gecode_warp.train` writes: `config.json`, the TensorBoard scalars (`episode/return`: mean task
 return of the episodes that ended in a logged epoch, proximity bonus excluded; `design/limbs`; `perf/steps_per_s`;
-`eval/return` when deterministic evaluation ran) and, for GeCode, `genes.jsonl` (live anchors). Steps/s is the mean
-over the logged epochs after the first (which loads kernels and captures graphs). Returns (nan where no episode had
+`eval/return` when deterministic evaluation ran) and, for GeCode, `genes.jsonl` (live anchors). Wall s runs from the
+event file's creation (the start of training, after the env and networks are built) to the last logged epoch; train
+steps/s is the env steps over the wall time between the first logged epoch (which loads kernels and captures graphs)
+and the last. A run with no logged epoch gets a row of dashes. Returns (nan where no episode had
 ended) are read at the first logged epoch at or after each fraction of the run in `--at`, and averaged over the last
 `--last` logged epochs that had any. The device column is what config.json names (`cuda:0`); name the card next to
 any figure you report.
@@ -16,16 +18,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from pathlib import Path
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 
-def scalars(run: Path) -> dict[str, list[tuple[int, float, float]]]:
-  """{tag: [(step = interactions, value, wall time)]} of a run's TensorBoard events."""
+def scalars(run: Path) -> tuple[dict[str, list[tuple[int, float, float]]], float]:
+  """({tag: [(step = interactions, value, wall time)]}, wall time of the first event) of a run's TensorBoard events."""
   acc = EventAccumulator(str(run), size_guidance={"scalars": 0})
   acc.Reload()
-  return {tag: [(e.step, e.value, e.wall_time) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+  series = {tag: [(e.step, e.value, e.wall_time) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+  return series, acc.FirstEventTimestamp() if series else math.nan
 
 
 def mean(series: list[tuple[int, float, float]]) -> float:
@@ -34,17 +38,19 @@ def mean(series: list[tuple[int, float, float]]) -> float:
   return sum(values) / len(values) if values else math.nan
 
 
-def row(run: Path, at: list[float], last: int) -> str:
+def row(run: Path, at: list[float], last: int, width: int) -> str:
   cfg = json.loads((run / "config.json").read_text())
   per_epoch = math.ceil(cfg["ppo"]["batch"] / cfg["num_worlds"]) * cfg["num_worlds"]
-  tags = scalars(run)
+  tags, start = scalars(run)
+  cells = [run.name, cfg["algo"], cfg["task"], str(cfg["num_worlds"]), str(cfg["device"]), str(cfg["seed"])]
   rate = tags.get("perf/steps_per_s", [])  # logged every log step; returns only where episodes ended
   if not rate:
-    raise SystemExit(f"{run}: no logged epoch in its TensorBoard events")
+    print(f"{run}: no logged epoch in its TensorBoard events", file=sys.stderr)
+    return "| " + " | ".join(cells + ["-"] * (width - len(cells))) + " |"
   ret = tags.get("episode/return", [])
-  steps, wall = rate[-1][0], rate[-1][2] - rate[0][2]
-  cells = [run.name, cfg["algo"], cfg["task"], str(cfg["num_worlds"]), str(cfg["device"]), str(cfg["seed"])]
-  cells += [f"{steps // per_epoch}", f"{steps:,}", f"{wall:.0f}", f"{mean(rate[1:] or rate):,.0f}"]
+  (first, _, t_first), (steps, _, t_last) = rate[0], rate[-1]
+  train_rate = (steps - first) / (t_last - t_first) if len(rate) > 1 else rate[0][1]
+  cells += [f"{steps // per_epoch}", f"{steps:,}", f"{t_last - start:.0f}", f"{train_rate:,.0f}"]
   for frac in at:
     hit = next((v for s, v, _ in ret if s >= frac * steps), math.nan)
     cells.append(f"{hit:.1f}")
@@ -73,7 +79,7 @@ def main() -> None:
   head += [f"return, last {args.last}", f"limbs, last {args.last}", "eval return", "live anchors"]
   print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
   for run in args.runs:
-    print(row(run, args.at, args.last), flush=True)
+    print(row(run, args.at, args.last, len(head)), flush=True)
 
 
 if __name__ == "__main__":

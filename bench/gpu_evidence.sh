@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU runs behind BENCHMARKS.md, each under its own time limit, logs under $OUT/logs (`tests`, `min`: one 10-min call).
 #   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
-#   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (<10 min)
+#   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (limits: 580 s)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
 #   bash bench/gpu_evidence.sh update    train throughput with each matmul precision (and bf16 autocast) and row
 #                                        layout, the env step's device time by kernel against the raw physics, then
@@ -49,7 +49,7 @@ case $mode in
   min)
     tests
     sync_crawler
-    env_sweep env_graph 120 crawler 4096 --step-graph
+    env_sweep env_graph 100 crawler 4096 --step-graph
     train ;;
   full)
     tests

@@ -4,7 +4,7 @@ For each task, builds the env at N worlds with (a) the previous capacities (4 S 
 and 4 nconmax + nv constraint rows per world, S slots) and (b) the current defaults (S + 16 and
 8 S + nv), runs 30 env steps of random actions so the worlds hold random designs in mixed stages,
 then times `mujoco_warp.step` of the env's model/data (best of 3 rounds of 5 steps, a device sync
-around each round). Also prints the largest per-world constraint count seen and any overflow.
+around each round; on CUDA the rounds replay one CUDA graph, as the env's substeps do). Also prints the largest per-world constraint count seen and any overflow.
 
     python bench/physics_capacity.py --tasks crawler walker-hard --num-worlds 64 --device cpu
 """
@@ -27,14 +27,26 @@ from gecode_warp.superset import compile_slot_model  # noqa: E402
 
 
 def step_ms(env: CoDesignEnv) -> float:
+  """Best of 3 rounds of 5 `mujoco_warp.step`s, in ms per step; on CUDA the 5 steps replay from one CUDA graph (as
+  the env runs its substeps), captured after an eager round that loads every kernel."""
   m, d = env.sim.model, env.sim.data
   best = float("inf")
   with wp.ScopedDevice(env.sim.wp_device):
+
+    def five():
+      for _ in range(5):
+        mjw.step(m, d)
+
+    run = five
+    if wp.get_device(env.sim.wp_device).is_cuda:
+      five()
+      with wp.ScopedCapture() as capture:
+        five()
+      run = lambda: wp.capture_launch(capture.graph)  # noqa: E731
     for _ in range(3):
       wp.synchronize()
       t0 = time.perf_counter()
-      for _ in range(5):
-        mjw.step(m, d)
+      run()
       wp.synchronize()
       best = min(best, (time.perf_counter() - t0) / 5 * 1e3)
   return best
@@ -70,7 +82,7 @@ def main() -> None:
       name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
       nefc = int(wp.to_torch(d.nefc).max())
       overflow = int(env.overflow.max())
-      print(f"| {task} | {n} | {name} | {label} | {d.naconmax // n} | {d.njmax} | {ms:.1f} | {nefc} | {overflow} |")
+      print(f"| {task} | {n} | {name} | {label} | {d.naconmax // n} | {d.njmax} | {ms:.3f} | {nefc} | {overflow} |")
 
 
 if __name__ == "__main__":

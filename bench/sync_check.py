@@ -2,7 +2,9 @@
 
 Warms the env up (compiles kernels, captures the physics graph or, with --step-graph, the whole-step graph), then runs
 `--steps` env steps with random actions under `torch.cuda.set_sync_debug_mode("error")`, which
-raises on any synchronising torch call (`.item()`, `nonzero`, device-to-host copies, ...).
+raises on any synchronising torch call (`.item()`, `nonzero`, device-to-host copies, ...), while counting calls of
+Warp's host synchronisations (`wp.synchronize*`, which torch cannot see; TerrainCrosser's reset lift loop makes them
+by design, `gecode_warp.graphs.DeviceLoop`).
 
     python bench/sync_check.py --tasks crawler walker-hard terraincrosser stepper --num-worlds 4096
 """
@@ -10,6 +12,7 @@ raises on any synchronising torch call (`.item()`, `nonzero`, device-to-host cop
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 
@@ -21,6 +24,29 @@ wp.config.log_level = wp.LOG_WARNING
 from env_throughput import random_actions  # noqa: E402  (the same action mix; bench/ is on the script's path)
 
 from gecode_warp.env import CoDesignEnv  # noqa: E402
+
+_WARP_SYNCS = ("synchronize", "synchronize_device", "synchronize_stream", "synchronize_event")
+
+
+@contextlib.contextmanager
+def counting_warp_syncs(calls: list[str]):
+  """Append the name of every Warp host synchronisation made inside the block to `calls` (the calls still run)."""
+  originals = {name: getattr(wp, name) for name in _WARP_SYNCS}
+
+  def counted(name):
+    def call(*args, **kwargs):
+      calls.append(name)
+      return originals[name](*args, **kwargs)
+
+    return call
+
+  for name in _WARP_SYNCS:
+    setattr(wp, name, counted(name))
+  try:
+    yield
+  finally:
+    for name, fn in originals.items():
+      setattr(wp, name, fn)
 
 
 def main() -> None:
@@ -43,24 +69,30 @@ def main() -> None:
       env.step(pool[k % len(pool)])
     torch.cuda.synchronize()
     done = torch.zeros((), device=env.device)
-    status = "ok"
+    status, warp_syncs = "ok", []
     t0 = time.perf_counter()
     try:
       torch.cuda.set_sync_debug_mode("error")
-      for k in range(args.steps):
-        _, _, terminated, truncated, _ = env.step(pool[k % len(pool)])
-        done += (terminated | truncated).sum()
+      with counting_warp_syncs(warp_syncs):
+        for k in range(args.steps):
+          _, _, terminated, truncated, _ = env.step(pool[k % len(pool)])
+          done += (terminated | truncated).sum()
     except RuntimeError as exc:
       status = f"SYNC: {str(exc).splitlines()[0]}"
     finally:
       torch.cuda.set_sync_debug_mode("default")
     torch.cuda.synchronize()
     elapsed = time.perf_counter() - t0
-    rows.append((task, args.num_worlds, torch.cuda.get_device_name(), status, int(done.item()), elapsed))
+    if warp_syncs and status == "ok":
+      status = f"SYNC: {len(warp_syncs)} Warp host synchronisations"
+    row = (task, args.num_worlds, torch.cuda.get_device_name(), status, len(warp_syncs), int(done.item()), elapsed)
+    rows.append(row)
     print(f"{task}: {status}", file=sys.stderr, flush=True)
-  print("| task | worlds | device | sync check | episodes ended | seconds |\n|---|---|---|---|---|---|")
-  for task, n, dev, status, ended, sec in rows:
-    print(f"| {task} | {n} | {dev} | {status} | {ended} | {sec:.2f} |")
+  print(
+    "| task | worlds | device | sync check | Warp syncs | episodes ended | seconds |\n|---|---|---|---|---|---|---|"
+  )
+  for task, n, dev, status, syncs, ended, sec in rows:
+    print(f"| {task} | {n} | {dev} | {status} | {syncs} | {ended} | {sec:.2f} |")
 
 
 if __name__ == "__main__":
