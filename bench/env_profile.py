@@ -1,12 +1,18 @@
 """Where the env step's time goes beyond the physics: device time by kernel, env step against raw physics.
 
 For each task, profiles `--steps` eager `CoDesignEnv.step` calls of `--num-worlds` worlds (random actions as in
-`env_throughput.py`, after `--warmup` steps that de-synchronise the worlds' stages), then `--steps` raw physics steps
-(frame_skip `mujoco_warp.step` calls) of the same model and data under the env's own controls (replayed as in
-`env_throughput.py`), with the torch profiler (CUPTI sees the Warp and mujoco_warp kernels too). It prints the device
-ms per step of both and, per kernel name, the env step's device time minus the physics' (the kernels of
-observations, rewards, design commits and resets, and the physics kernels the env runs more of), largest first.
-Kernels run eagerly, so launch gaps are not counted: `env_throughput.py` times the graphed step.
+`env_throughput.py`, after `--warmup` steps that de-synchronise the worlds' stages), then the raw physics of the same
+steps (frame_skip eager `mujoco_warp.step` calls of the same model and data), with the torch profiler (CUPTI sees the
+Warp and mujoco_warp kernels too). The raw physics replays the profiled window as `env_throughput.py` does: the env
+state is snapshotted before the profiled steps, an unprofiled pass re-runs them from the snapshot and records what
+each step's physics started from (qpos, qvel, qacc_warmstart, ctrl, the model rows of committed designs), and each
+raw step copies that in outside the profiler, which records the substeps alone (one profiler session per step). Device
+time sums the device-side events only (kernels, memcpys and memsets on the GPU; not the CPU ops and runtime calls
+that launched them, which carry the same time, nor GPU user annotations), as torch's own table does, so every kernel
+counts once. It prints the device ms per step of both and, per kernel name, the env step's device time minus the
+physics' (the kernels of observations, rewards, design commits and resets, and the physics kernels the env runs more
+of), largest first. Kernels run eagerly, so launch gaps are not counted: `env_throughput.py` times the graphed step.
+On the CPU device it sums the torch ops' self CPU time instead (Warp's CPU kernels are not seen), a smoke test only.
 
     python bench/env_profile.py --tasks crawler walker-hard --num-worlds 4096
 """
@@ -18,29 +24,45 @@ from collections import Counter
 
 import torch
 import warp as wp
+from torch.autograd import DeviceType
 from torch.profiler import ProfilerActivity, profile
 
 wp.config.log_level = wp.LOG_WARNING
 
-from env_throughput import NUM_ACTION_SETS, env_controls, random_actions, raw_physics, sync  # noqa: E402
+from env_throughput import NUM_ACTION_SETS, RawReplay, random_actions, record_window, sync  # noqa: E402
 
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv  # noqa: E402
 
 
-def device_us(run, steps: int, cuda: bool) -> Counter:
-  """Self device time in us per step by kernel name (self CPU time without CUDA) of `steps` calls of `run(i)`."""
-  activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
-  with profile(activities=activities) as prof:
-    for i in range(steps):
-      run(i)
-    sync(cuda)
+def event_us(events, cuda: bool) -> Counter:
+  """Time in us by name of profiler events (`FunctionEvent`s): on CUDA the device-side events only (each kernel,
+  memcpy and memset once; a CPU op's self device time is its kernels' again), else the self CPU time of every op."""
   times = Counter()
-  for e in prof.key_averages():
-    t = e.self_device_time_total if cuda else e.self_cpu_time_total
+  for e in events:
+    if cuda:
+      if e.device_type != DeviceType.CUDA or e.is_user_annotation:
+        continue
+      t = e.self_device_time_total  # a device event's own duration
+    else:
+      t = e.self_cpu_time_total
     if t > 0:
-      times[e.key] += t / steps
+      times[e.key] += t
   return times
+
+
+def profiled(fn, cuda: bool) -> Counter:
+  """`event_us` of one profiler session around `fn()`, synchronised before and after."""
+  activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+  sync(cuda)
+  with profile(activities=activities) as prof:
+    fn()
+    sync(cuda)
+  return event_us(prof.events(), cuda)
+
+
+def per_step(times: Counter, steps: int) -> Counter:
+  return Counter({k: t / steps for k, t in times.items()})
 
 
 def profile_task(task: str, args: argparse.Namespace, cuda: bool) -> None:
@@ -52,14 +74,25 @@ def profile_task(task: str, args: argparse.Namespace, cuda: bool) -> None:
   for i in range(args.warmup):
     env.step(actions[i % NUM_ACTION_SETS])
   sync(cuda)
-  step = device_us(lambda i: env.step(actions[i % NUM_ACTION_SETS]), args.steps, cuda)
-  raw = device_us(raw_physics(env, env_controls(env, actions, cuda), False), args.steps, cuda)
+  start = env.state_dict()
+
+  def env_steps():
+    for i in range(args.steps):
+      env.step(actions[i % NUM_ACTION_SETS])
+
+  step = per_step(profiled(env_steps, cuda), args.steps)
+  rec, _ = record_window(env, actions, args.steps, start, cuda)
+  replay = RawReplay(env, rec, cuda, graph=False)
+  raw = Counter()
+  replay.run(lambda substeps: raw.update(profiled(substeps, cuda)))  # the state copies stay outside the profiler
+  raw = per_step(raw, args.steps)
   extra = Counter({k: step[k] - raw.get(k, 0.0) for k in step})
   env_ms, raw_ms = sum(step.values()) / 1e3, sum(raw.values()) / 1e3
   name = torch.cuda.get_device_name(device) if cuda else "cpu"
+  what = "device time" if cuda else "torch-op CPU time"
   print(
-    f"\n{task}, {args.num_worlds} worlds, {name}: env step {env_ms:.3f} ms device time, raw physics {raw_ms:.3f} ms,"
-    f" difference {env_ms - raw_ms:.3f} ms\n"
+    f"\n{task}, {args.num_worlds} worlds, {name}: env step {env_ms:.3f} ms {what}, raw physics {raw_ms:.3f} ms,"
+    f" difference {env_ms - raw_ms:.3f} ms (replay max |dq|, |dv| {replay.max_error.item():.3g})\n"
   )
   print("| kernel | env us/step | physics us/step | difference us/step |\n|---|---|---|---|")
   for key, diff in extra.most_common(args.top):
@@ -77,6 +110,8 @@ def main() -> None:
   parser.add_argument("--top", type=int, default=20, help="kernels listed")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
+  if args.steps < 1:
+    parser.error(f"--steps must be at least 1, got {args.steps}")
   cuda = torch.device(args.device).type == "cuda"
   for task in args.tasks:
     profile_task(task, args, cuda)

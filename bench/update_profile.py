@@ -2,18 +2,20 @@
 
 Collects `--epochs` epochs of `BodyGenPPO` on the env (BodyGen's settings), builds the batch, then times
 `--steps` eager minibatch steps (critic and actor: forward, backward, gradient clip, Adam) of `--minibatch` states
-of one stage, for each matmul precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores, "bf16": TF32
-and the learner's `--ppo.bf16-autocast`) and each row layout in `--rows` ("padded": all B x L
-rows, "packed": the per-row layers on valid rows only, `--ppo.pack-rows`), and prints:
+of one stage (the first single-stage minibatch of the update's first stage-ordered shuffle), for each matmul
+precision in `--matmul` ("highest": fp32, "high": TF32 tensor cores, "bf16": TF32 and the learner's
+`--ppo.bf16-autocast`) and each row layout in `--rows` ("padded": all B x L rows, "packed": the per-row layers on
+valid rows only, `--ppo.pack-rows`, in as many row slots as `BodyGenPPO.update` would give this batch: the most
+valid rows of any minibatch of its passes' shuffles, rounded up to a multiple of the minibatch size), and prints:
 
 1. a table of ms per minibatch step by stage, precision and layout, with the implied update s/epoch at BodyGen's 10
    passes, the tensor traffic of one control-stage step (bytes of every non-view operator's inputs and outputs, a
    deterministic, machine-independent proxy for a memory-bound step), its matmul work (`FlopCounterMode`'s count,
    forward and backward) and the rate it implies at the step's time (set against the card's peak, it tells a
-   compute-bound step from one bound by memory traffic or launches), the mean valid rows per state and the
-   `build_batch` time;
-2. the top kernels (device time) of `--profile-steps` control-stage steps at the first and at the last precision
-   and layout.
+   compute-bound step from one bound by memory traffic or launches), the mean valid rows per state, the row slots
+   a step's per-row layers run on and the `build_batch` time;
+2. the top kernels (device time of device-side events only; on the CPU, operators by self CPU time) of
+   `--profile-steps` control-stage steps at the first and at the last precision and layout.
 
     python bench/update_profile.py --task crawler --num-worlds 4096
 """
@@ -28,6 +30,7 @@ import time
 
 import torch
 import warp as wp
+from torch.autograd import DeviceType
 from torch.profiler import ProfilerActivity, profile
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
@@ -46,17 +49,38 @@ def sync(device: torch.device) -> None:
     torch.cuda.synchronize(device)
 
 
-def stage_minibatch(batch: Batch, stage: int, size: int) -> Batch | None:
-  """The first `size` trainable states of `stage` (None when the batch holds fewer)."""
-  idx = torch.nonzero(batch.valid & (batch.stage == stage)).flatten()
-  return batch.take(idx[:size]) if idx.numel() >= size else None
+def update_orders(ppo: BodyGenPPO, batch: Batch) -> list[torch.Tensor]:
+  """The `passes` stage-ordered shuffles of `batch` that `BodyGenPPO.update` steps through (invalid states last),
+  drawn from the global generator as the update draws them."""
+  key = torch.where(batch.valid, batch.stage, 3)
+  orders = []
+  for _ in range(ppo.cfg.passes):
+    perm = torch.randperm(key.shape[0], device=key.device)
+    orders.append(perm[torch.sort(key[perm], stable=True).indices])
+  return orders
 
 
-def use_layout(ppo: BodyGenPPO, mb: Batch, layout: str) -> None:
-  """Set the learner's row capacity for `mb`: None (padded) or its valid rows rounded up as an update would."""
+def stage_minibatch(batch: Batch, order: torch.Tensor, stage: int, size: int) -> Batch | None:
+  """The first minibatch of the update's shuffle `order` whose `size` states are all in `stage` (None if none is)."""
+  counts = torch.bincount(torch.where(batch.valid, batch.stage, 3), minlength=4).tolist()
+  start = sum(counts[:stage])
+  lo = -(-start // size) * size
+  return batch.take(order[lo : lo + size]) if lo + size <= start + counts[stage] else None
+
+
+def update_capacity(ppo: BodyGenPPO, batch: Batch, orders: list[torch.Tensor]) -> int:
+  """The packed rows `BodyGenPPO.update` would size its steps by on `batch` shuffled by `orders`: the most valid rows
+  of any minibatch of all its passes (`_row_capacity`; `_set_capacity` rounds it up to a multiple of the minibatch
+  size)."""
+  return int(ppo._row_capacity(batch, orders))
+
+
+def use_layout(ppo: BodyGenPPO, capacity: int, layout: str) -> None:
+  """Set the learner's row capacity: None (padded) or `capacity` (packed, from `update_capacity`) rounded up as the
+  update rounds it."""
   ppo._capacity = None
   if layout == "packed":
-    ppo._set_capacity(int(mb.valid_rows.sum()))
+    ppo._set_capacity(capacity)
 
 
 @contextlib.contextmanager
@@ -72,9 +96,9 @@ def precision(name: str, ppo: BodyGenPPO):
     ppo.cfg = cfg
 
 
-def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int, layout: str) -> float:
+def time_steps(ppo: BodyGenPPO, mb: Batch, stage: int, steps: int, warmup: int, layout: str, capacity: int) -> float:
   """ms per eager minibatch step on `mb` (all states in `stage`) with `layout` rows."""
-  use_layout(ppo, mb, layout)
+  use_layout(ppo, capacity, layout)
   parts = [(stage, 0, mb.stage.shape[0])]
   for _ in range(warmup):
     ppo._minibatch_step(mb, parts)
@@ -101,10 +125,10 @@ class TensorTraffic(TorchDispatchMode):
     return out
 
 
-def step_census(ppo: BodyGenPPO, mb: Batch, stage: int, layout: str) -> tuple[float, float]:
+def step_census(ppo: BodyGenPPO, mb: Batch, stage: int, layout: str, capacity: int) -> tuple[float, float]:
   """(MB of tensor traffic, GFLOP of matmul work) of one eager minibatch step on `mb` (all states in `stage`) with
   `layout` rows."""
-  use_layout(ppo, mb, layout)
+  use_layout(ppo, capacity, layout)
   traffic, flops = TensorTraffic(), FlopCounterMode(display=False)
   for mode in (traffic, flops):  # one step each: nested, the two modes would see each other's work
     with mode:
@@ -112,9 +136,9 @@ def step_census(ppo: BodyGenPPO, mb: Batch, stage: int, layout: str) -> tuple[fl
   return traffic.bytes / 1e6, flops.get_total_flops() / 1e9
 
 
-def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str) -> str:
-  """Markdown table of the `top` operators/kernels by self device time (self CPU time without CUDA)."""
-  use_layout(ppo, mb, layout)
+def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str, capacity: int) -> str:
+  """Markdown table of the `top` kernels by device time (on the CPU: operators by self CPU time)."""
+  use_layout(ppo, capacity, layout)
   cuda = mb.stage.device.type == "cuda"
   activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
   parts = [(2, 0, mb.stage.shape[0])]
@@ -124,8 +148,14 @@ def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str) 
     for _ in range(steps):
       ppo._minibatch_step(mb, parts)
     sync(mb.stage.device)
-  events = [e for e in prof.key_averages() if (e.self_device_time_total if cuda else e.self_cpu_time_total) > 0]
-  self_time = (lambda e: e.self_device_time_total) if cuda else (lambda e: e.self_cpu_time_total)
+  if cuda:  # device-side events only (kernels, copies, fills), as torch's `_build_table` sums them: an operator's
+    # self device time is that of the kernels it launched, which are events of their own too
+    keep = lambda e: e.device_type == DeviceType.CUDA and not e.is_user_annotation  # noqa: E731
+    self_time = lambda e: e.self_device_time_total  # noqa: E731
+  else:  # operators' self CPU time (children excluded)
+    keep = lambda e: True  # noqa: E731
+    self_time = lambda e: e.self_cpu_time_total  # noqa: E731
+  events = [e for e in prof.key_averages() if keep(e) and self_time(e) > 0]
   events.sort(key=self_time, reverse=True)
   total = sum(self_time(e) for e in events)
   lines = [f"| kernel ({'device' if cuda else 'cpu'} self time) | calls/step | ms/step | share |", "|---|---|---|---|"]
@@ -167,27 +197,33 @@ def main() -> None:
   sync(env.device)
   build_s = time.perf_counter() - t0
   name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
-  minibatches = {st: stage_minibatch(batch, st, args.minibatch) for st in range(3)}
-  steps_per_update = 10 * (int(batch.valid.sum()) // args.minibatch)
+  orders = update_orders(ppo, batch)  # the update's shuffles: its minibatches and the row capacity they need
+  minibatches = {st: stage_minibatch(batch, orders[0], st, args.minibatch) for st in range(3)}
+  steps_per_update = ppo.cfg.passes * (int(batch.valid.sum()) // args.minibatch)
+  capacity = update_capacity(ppo, batch, orders)  # the packed steps' row slots, as the update sizes them
+  use_layout(ppo, capacity, "packed")
+  slots = {"padded": args.minibatch * env.num_limbs, "packed": ppo._capacity}
   mean_rows = batch.valid_rows[batch.valid].sum(1).float().mean().item()
   print(
     "| task | worlds | device | matmul | rows | minibatch | ms/step topology | ms/step attribute | ms/step control |"
     " update s/epoch at control rate | MB moved per control step | GFLOP per control step | control TFLOP/s |"
-    " valid rows per state | build_batch s |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    " valid rows per state | row slots per step | build_batch s |"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
   for matmul in args.matmul:
     for layout in args.rows:
       with precision(matmul, ppo):
         ms = {
-          st: time_steps(ppo, mb, st, args.steps, args.warmup, layout) if mb is not None else math.nan
+          st: time_steps(ppo, mb, st, args.steps, args.warmup, layout, capacity) if mb is not None else math.nan
           for st, mb in minibatches.items()
         }
-        census = None if minibatches[2] is None else step_census(ppo, minibatches[2], 2, layout)
+        census = None if minibatches[2] is None else step_census(ppo, minibatches[2], 2, layout, capacity)
       cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
       moved = "- | - | -" if census is None else f"{census[0]:,.0f} | {census[1]:.1f} | {census[1] / ms[2]:.2f}"
       print(
         f"| {args.task} | {args.num_worlds} | {name} | {matmul} | {layout} | {args.minibatch} | {cells} |"
-        f" {ms[2] * steps_per_update / 1e3:.2f} | {moved} | {mean_rows:.1f} of {env.num_limbs} | {build_s:.3f} |",
+        f" {ms[2] * steps_per_update / 1e3:.2f} | {moved} | {mean_rows:.1f} of {env.num_limbs} |"
+        f" {slots[layout]:,} | {build_s:.3f} |",
         flush=True,
       )
   if minibatches[2] is None:
@@ -195,7 +231,7 @@ def main() -> None:
   for matmul, layout in dict.fromkeys([(args.matmul[0], args.rows[0]), (args.matmul[-1], args.rows[-1])]):
     print(f"\ncontrol-stage minibatch step, matmul {matmul}, {layout} rows, {args.profile_steps} steps:\n")
     with precision(matmul, ppo):
-      print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top, layout))
+      print(kernel_table(ppo, minibatches[2], args.profile_steps, args.top, layout, capacity))
 
 
 if __name__ == "__main__":
