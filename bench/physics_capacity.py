@@ -4,7 +4,8 @@ For each task, builds the env at N worlds with (a) the previous capacities (4 S 
 and 4 nconmax + nv constraint rows per world, S slots) and (b) the current defaults (S + 16 and
 8 S + nv), runs 30 env steps of random actions so the worlds hold random designs in mixed stages,
 then times `mujoco_warp.step` of the env's model/data (best of 3 rounds of 5 steps, a device sync
-around each round; on CUDA the rounds replay one CUDA graph, as the env's substeps do). Also prints the largest per-world constraint count seen and any overflow.
+around each round; on CUDA the rounds replay one CUDA graph, as the env's substeps do). Also prints
+the largest per-world constraint count seen and any overflow.
 
     python bench/physics_capacity.py --tasks crawler walker-hard --num-worlds 64 --device cpu
 """

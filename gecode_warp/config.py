@@ -126,7 +126,7 @@ class GeCodeConfig:
   gene2body: bool = _help("condition the design policy on the Morphogene", default=True)
   gene2brain: bool = _help("condition the control policy on the Morphogene", default=True)
   direct_concat: bool = _help("ablation: concatenate the Morphogene itself instead of AdaConcat", default=False)
-  gene_update: bool = _help("move and eliminate anchors every epoch", default=True)
+  gene_update: bool = _help("move, eliminate and resample anchors (at every judgment, see window_steps)", default=True)
 
   def __post_init__(self):
     _check(self, **_GENE_RULES, window_steps=_optional(_NON_NEGATIVE))

@@ -126,7 +126,7 @@ def test_anchors_are_judged_once_the_window_holds_its_transitions():
     out = pool.update(gi, genes[gi] + 0.1 * epoch, returns, lengths, valid, valid)
     assert out["hits"].tolist() == [2 * (epoch + 1)] * 5 and out["judged"].item() == (epoch == 2)
     if epoch < 2:
-      assert pool.window_steps.item() == 300 * (epoch + 1)
+      assert pool.gathered_steps.item() == 300 * (epoch + 1)
       torch.testing.assert_close(pool.genes, genes)
       torch.testing.assert_close(pool.probs, torch.full((5,), 0.2))
   assert out["eliminated"].sum().item() == 0 and pool.alive.all()
@@ -139,7 +139,7 @@ def test_anchors_are_judged_once_the_window_holds_its_transitions():
   torch.testing.assert_close(out["beta"], beta)
   target = (1 - beta[:, None]) * (genes + 0.2) + beta[:, None] * (genes[4] + 0.2)
   torch.testing.assert_close(pool.genes, 0.9 * genes + 0.1 * target)
-  assert pool.window_steps.item() == 0 and pool.window_hits.sum().item() == 0
+  assert pool.gathered_steps.item() == 0 and pool.gathered_hits.sum().item() == 0
   assert torch.isinf(pool.best_return).all() and torch.isinf(pool.top_returns).all()
   with pytest.raises(ValueError, match="window_steps must be None or >= 0, got -1"):
     MorphogeneConfig(window_steps=-1)

@@ -98,9 +98,10 @@ class MorphogenePool(nn.Module):
   """N_G Morphogene anchors with their sampling distribution and the statistics of the open window (buffers: they
   checkpoint).
 
-  Buffers: genes [N_G, g], alive [N_G] bool, probs [N_G] (0 for eliminated anchors); the window's steps [] int64
-  (lengths of its finished episodes, summed), hits [N_G] int64, best_return [N_G] and best_code [N_G, g] (each anchor's
-  best hit so far; -inf: none), top_returns [N_G, top_n] (its best hit returns, -inf padded).
+  Buffers: genes [N_G, g], alive [N_G] bool, probs [N_G] (0 for eliminated anchors); of the open window:
+  gathered_steps [] int64 (its finished episodes' lengths, summed), gathered_hits [N_G] int64, best_return [N_G] and
+  best_code [N_G, g] (each anchor's best hit so far; -inf: none), top_returns [N_G, top_n] (its best hit returns,
+  -inf padded).
   """
 
   def __init__(self, initial: torch.Tensor, cfg: MorphogeneConfig):
@@ -114,8 +115,8 @@ class MorphogenePool(nn.Module):
     self.register_buffer("genes", initial.clone().float())
     self.register_buffer("alive", torch.ones(ng, dtype=torch.bool, device=dev))
     self.register_buffer("probs", torch.full((ng,), 1.0 / ng, device=dev))
-    self.register_buffer("window_steps", torch.zeros((), dtype=torch.int64, device=dev))
-    self.register_buffer("window_hits", torch.zeros(ng, dtype=torch.int64, device=dev))
+    self.register_buffer("gathered_steps", torch.zeros((), dtype=torch.int64, device=dev))
+    self.register_buffer("gathered_hits", torch.zeros(ng, dtype=torch.int64, device=dev))
     self.register_buffer("best_return", torch.full((ng,), -math.inf, device=dev))
     self.register_buffer("best_code", torch.zeros_like(self.genes))
     self.register_buffer("top_returns", torch.full((ng, cfg.top_n), -math.inf, device=dev))
@@ -159,15 +160,15 @@ class MorphogenePool(nn.Module):
     hit = valid & hit & self.alive[gene_index]
     member = hit[None, :] & (gene_index[None, :] == torch.arange(ng, device=genes.device)[:, None])  # [N_G, K]
     scores = torch.where(member, returns[None, :].float(), -math.inf)
-    self.window_hits += member.sum(1)
-    self.window_steps += torch.where(valid, lengths, 0).sum()
+    self.gathered_hits += member.sum(1)
+    self.gathered_steps += torch.where(valid, lengths, 0).sum()
     epoch_r, epoch_k = scores.max(1)
     better = epoch_r > self.best_return
     self.best_code.copy_(torch.where(better[:, None], codes[epoch_k].float(), self.best_code))
     self.best_return.copy_(torch.maximum(epoch_r, self.best_return))
     self.top_returns.copy_(torch.cat([self.top_returns, scores], 1).topk(cfg.top_n, dim=1).values)
-    judged = (self.window_steps > 0) & (self.window_steps >= cfg.window_steps)
-    counts, local_r, local_z = self.window_hits.clone(), self.best_return, self.best_code
+    judged = (self.gathered_steps > 0) & (self.gathered_steps >= cfg.window_steps)
+    counts, local_r, local_z = self.gathered_hits.clone(), self.best_return, self.best_code
     has = counts > 0
     glob_gene = torch.argmax(torch.where(has, local_r, -math.inf))
     glob_r, glob_z = local_r[glob_gene], local_z[glob_gene]
@@ -189,8 +190,8 @@ class MorphogenePool(nn.Module):
     self.probs.copy_(torch.where(judged, torch.softmax(logits, 0), self.probs))
     self.alive.copy_(keep)
     # a judgment opens a new window
-    self.window_steps.copy_(torch.where(judged, 0, self.window_steps))
-    self.window_hits.copy_(torch.where(judged, 0, self.window_hits))
+    self.gathered_steps.copy_(torch.where(judged, 0, self.gathered_steps))
+    self.gathered_hits.copy_(torch.where(judged, 0, self.gathered_hits))
     self.best_return.copy_(torch.where(judged, -math.inf, self.best_return))
     self.top_returns.copy_(torch.where(judged, -math.inf, self.top_returns))
     zero = torch.zeros_like(q)

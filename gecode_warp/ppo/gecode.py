@@ -37,7 +37,7 @@ class GeCodePPO(BodyGenPPO):
     genes: pool hyper-parameters (`window_steps=None`: one epoch's transitions, horizon x worlds over all ranks).
     gene2body / gene2brain: condition the design / control stacks (ablations turn one off).
     direct_concat: Direct-Concat ablation instead of AdaConcat.
-    update_genes: move and eliminate anchors each epoch (off: the `--no-gecode.gene-update` ablation).
+    update_genes: move, eliminate and resample anchors (off: the `--no-gecode.gene-update` ablation).
     seed: seed of the anchor draws.
   """
 
