@@ -167,7 +167,7 @@ class TrainConfig:
     default="highest",
   )
   seed: int = _help("random seed", default=0)
-  interactions: int = _help("total environment transitions to train for", default=50_000_000)
+  interactions: int = _help("total environment transitions to train for (over all ranks)", default=50_000_000)
   run_dir: str = _help("directory of this run (config, checkpoints, TensorBoard events)", default="runs/default")
   log_every: int = _help("epochs between log lines (and host transfers of logging scalars)", default=1)
   checkpoint_every: int = _help("epochs between checkpoints", default=10)

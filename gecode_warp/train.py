@@ -219,19 +219,20 @@ class Trainer:
       from torch.utils.tensorboard import SummaryWriter
 
       self._writer = SummaryWriter(str(self.run_dir))
-    per_epoch = self.ppo.horizon * cfg.num_worlds
+    world = distributed.world_size()
+    per_epoch = self.ppo.horizon * cfg.num_worlds * world  # transitions of all ranks
     epochs = math.ceil(cfg.interactions / per_epoch)
     if self.epoch == 0:
       self.env.reset()
     if lead:
       print(
         f"[gecode_warp] {cfg.task}: {cfg.num_worlds} worlds x {distributed.world_size()} ranks on {self.env.device}, "
-        f"horizon {self.ppo.horizon}, {epochs} epochs of {per_epoch} transitions per rank -> {self.run_dir}",
+        f"horizon {self.ppo.horizon}, {epochs} epochs of {per_epoch} transitions -> {self.run_dir}",
         flush=True,
       )
     pending: dict[str, torch.Tensor] = {}
     t_log = time.perf_counter()
-    steps_since = 0
+    steps_since = epochs_since = 0
     while self.epoch < epochs:
       stats = self.ppo.collect()
       losses = self.ppo.update(self.ppo.build_batch())
@@ -239,18 +240,19 @@ class Trainer:
       self.epoch += 1
       self.interactions += per_epoch
       steps_since += per_epoch
+      epochs_since += 1
       for k, v in {**stats, **losses}.items():
         pending[k] = pending.get(k, torch.zeros((), device=v.device)) + v
       if self.epoch % cfg.log_every == 0 or self.epoch == epochs:
         keys = list(pending)
         totals = distributed.all_reduce_sum(torch.stack([pending[k] for k in keys]))  # episode stats of all ranks
         values = dict(zip(keys, totals.cpu().tolist(), strict=True))  # one transfer
-        world = distributed.world_size()
-        values = {k: v if k in stats else v / world for k, v in values.items()}  # losses: mean over ranks
+        # losses: mean over ranks and over the window's epochs (fewer than log_every at the end or after a resume)
+        values = {k: v if k in stats else v / (world * epochs_since) for k, v in values.items()}
         elapsed = time.perf_counter() - t_log
         if lead:
-          self._log(values, world * steps_since / max(elapsed, 1e-9))
-        pending, steps_since, t_log = {}, 0, time.perf_counter()
+          self._log(values, steps_since / max(elapsed, 1e-9))
+        pending, steps_since, epochs_since, t_log = {}, 0, 0, time.perf_counter()
       if lead and cfg.eval_every and self.epoch % cfg.eval_every == 0:
         result = self.evaluate(cfg.eval_episodes, top=0)
         print(f"eval  {self.epoch:5d} | deterministic return {result['mean_return']:9.2f}", flush=True)
@@ -266,8 +268,7 @@ class Trainer:
     ret, length, limbs = mean("return_sum"), mean("length_sum"), mean("limb_sum")
     overflows = int(values.pop("overflow_episodes"))
     non_finite = int(values.pop("non_finite_episodes"))
-    n_log = self.cfg.log_every
-    losses = {k: v / n_log for k, v in values.items()}
+    losses = values  # already means over the window's epochs
     print(
       f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s | episodes {int(episodes):6d}"
       f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {losses['policy_loss']:+.4f}"
@@ -374,8 +375,10 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
   A resumed run keeps its saved config but for `RESUME_FLAGS` and --device given with --resume, and writes to the
   directory it was resumed from; an evaluation uses the saved config but for `EVAL_FLAGS`, with --eval-episodes
   worlds, on --device (default: cuda if available). Any other flag given with --resume or --eval is an error, not
-  silently ignored.
+  silently ignored. An evaluation runs in one process (under torchrun every rank would evaluate and export).
   """
+  if cfg.eval and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+    raise ValueError(f"--eval runs in one process, not under torchrun (WORLD_SIZE {os.environ['WORLD_SIZE']})")
   cfg = dataclasses.replace(cfg, device=distributed.setup(cfg.device))  # torchrun: join the process group
   if cfg.resume and cfg.eval:
     raise ValueError(f"--resume {cfg.resume} and --eval {cfg.eval} exclude each other")

@@ -73,13 +73,15 @@ def _run(argv, out):
 
 def test_two_ranks_stay_identical_and_resume(tmp_path):
   run = tmp_path / "run"
-  r0, r1 = _run(ARGS + ["--algo", "bodygen", "--interactions", "80", "--run-dir", str(run)], tmp_path)
+  # --interactions counts every rank's transitions: 2 epochs of 2 ranks x 40
+  r0, r1 = _run(ARGS + ["--algo", "bodygen", "--interactions", "160", "--run-dir", str(run)], tmp_path)
   assert torch.equal(r0["params"], r1["params"])  # gradients averaged: one set of networks
   assert torch.equal(r0["obs_mean"], r1["obs_mean"]) and torch.equal(r0["design_std"], r1["design_std"])
   assert not torch.equal(r0["qpos"], r1["qpos"])  # each rank simulates its own worlds
   state = torch.load(run / "checkpoint.pt", weights_only=False)
   assert len(state["ranks"]) == 2 and state["epoch"] == 2
-  state["config"]["interactions"] = 160
+  assert state["interactions"] == 160
+  state["config"]["interactions"] = 320  # the worker resumes from the saved config
   torch.save(state, run / "checkpoint.pt")
   r0, r1 = _run(["--resume", str(run)], tmp_path)
   assert torch.equal(r0["params"], r1["params"])
@@ -115,7 +117,7 @@ def test_two_gecode_ranks_share_their_anchors(tmp_path):
     "--gecode.min-hits",
     "1",
     "--interactions",
-    "120",
+    "240",
     "--run-dir",
     str(tmp_path / "run"),
   ]

@@ -91,6 +91,27 @@ def test_bad_runs_are_usage_errors(capsys, argv, message):
   assert message in capsys.readouterr().err
 
 
+def test_eval_under_torchrun_is_a_usage_error(capsys, monkeypatch):
+  monkeypatch.setenv("WORLD_SIZE", "2")
+  with pytest.raises(SystemExit) as exit_info:
+    main(["--eval", "nowhere.pt"])
+  assert exit_info.value.code == 2
+  assert "--eval runs in one process, not under torchrun (WORLD_SIZE 2)" in capsys.readouterr().err
+
+
+def test_a_short_last_log_window_averages_its_own_epochs(tmp_path, capsys):
+  """With --log-every 3 over 4 epochs, the last line covers epoch 4 alone: its losses equal those of epoch 4 logged
+  every epoch (the same seeded run)."""
+
+  def last_line(log_every: int) -> str:
+    run = tmp_path / str(log_every)
+    main(ARGS + ["--interactions", "240", "--log-every", str(log_every), "--eval-every", "0", "--run-dir", str(run)])
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("epoch")]
+    return lines[-1].split("| policy")[1]
+
+  assert last_line(1) == last_line(3)
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
 def test_cuda_without_a_gpu_is_a_usage_error(capsys):
   with pytest.raises(SystemExit):
