@@ -57,6 +57,10 @@ def _worker(rank: int, port: int, argv: list[str], out: str) -> None:
       "design_std": p.design_scale.std.clone(),
       "qpos": trainer.env.qpos.clone(),
       "genes": p.pool.genes.clone() if hasattr(p, "pool") else None,
+      "stage_steps": [  # Adam steps each policy stage's parameters took
+        max(int(p.policy_opt.state[q]["step"]) if q in p.policy_opt.state else 0 for q in p.policy.stage_parameters(s))
+        for s in range(3)
+      ],
     },
     os.path.join(out, f"rank{rank}.pt"),
   )
@@ -78,6 +82,8 @@ def test_two_ranks_stay_identical_and_resume(tmp_path):
   assert torch.equal(r0["params"], r1["params"])  # gradients averaged: one set of networks
   assert torch.equal(r0["obs_mean"], r1["obs_mean"]) and torch.equal(r0["design_std"], r1["design_std"])
   assert not torch.equal(r0["qpos"], r1["qpos"])  # each rank simulates its own worlds
+  # as in one process, a stage no rank's minibatch held took no Adam step (the first epoch has no design states)
+  assert r0["stage_steps"] == r1["stage_steps"] and r0["stage_steps"][0] < r0["stage_steps"][2]
   state = torch.load(run / "checkpoint.pt", weights_only=False)
   assert len(state["ranks"]) == 2 and state["epoch"] == 2
   assert state["interactions"] == 160

@@ -123,6 +123,15 @@ class BodyGenPolicy(nn.Module):
     self.attribute_log_std = nn.Parameter(torch.full((NUM_ATTRIBUTES,), spec.attribute_log_std_init))
     self.control_log_std = nn.Parameter(torch.full((1,), spec.control_log_std_init))
 
+  def stage_parameters(self, stage: int) -> list[nn.Parameter]:
+    """The parameters only `stage`'s distribution uses (its stack, conditioning, head and log-std)."""
+    stack, head, extra = (
+      (self.topology, self.topology_head, []),
+      (self.attribute, self.attribute_head, [self.attribute_log_std]),
+      (self.control, self.control_head, [self.control_log_std]),
+    )[stage]
+    return [*stack.parameters(), *self.ada[stage].parameters(), *head.parameters(), *extra]
+
   def design_rows(self, obs_rows: torch.Tensor) -> torch.Tensor:
     """[B, L, D] -> [B, L, max_depth + 5]: the depth one-hot and the latents of each row [6.3]."""
     return torch.cat([obs_rows[..., : self.max_depth], obs_rows[..., -NUM_ATTRIBUTES:]], dim=-1)
@@ -279,6 +288,10 @@ class BodyGenCritic(nn.Module):
       nn.Sequential(nn.Linear(width, 512), nn.Tanh(), nn.Linear(512, 256), nn.Tanh(), _scaled_linear(256, 1))
       for _ in STAGES
     )
+
+  def stage_parameters(self, stage: int) -> list[nn.Parameter]:
+    """The parameters only `stage`'s value network uses (its stack, conditioning and head)."""
+    return [*self.stacks[stage].parameters(), *self.ada[stage].parameters(), *self.heads[stage].parameters()]
 
   def stage_value(
     self,

@@ -316,23 +316,23 @@ class BodyGenPPO:
     needed = [torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)]]
     if cfg.pack_rows:
       needed.append(self._row_capacity(batch, orders)[None])
-    host = torch.cat(needed).cpu().tolist()  # the one host transfer
-    counts, rows = host[: len(_STAGES)], host[len(_STAGES) :]
+    host = distributed.gather_cat(torch.cat(needed)[None]).cpu().tolist()  # the one host transfer: [ranks][3 or 4]
+    counts, rows = host[distributed.rank()][: len(_STAGES)], host[distributed.rank()][len(_STAGES) :]
     if rows:
       self._set_capacity(rows[0])
     total = sum(counts)
     num_minibatches = distributed.min_over_ranks(total // cfg.minibatch, dev)  # every rank steps together
-    starts = [sum(counts[:s]) for s in _STAGES]
     self._loss_sum.zero_()
     for order in orders:
       for m in range(num_minibatches):
         lo, hi = m * cfg.minibatch, (m + 1) * cfg.minibatch
-        parts = [(st, max(lo, starts[st]) - lo, min(hi, starts[st] + counts[st]) - lo) for st in _STAGES]
-        parts = [(st, a, b) for st, a, b in parts if b > a]
+        parts = _parts(counts, lo, hi)
         if self.graphs is not None and len(parts) == 1:
           self.graphs.run(parts[0][0], batch, order[lo:hi])
         else:
-          self._minibatch_step(batch.take(order[lo:hi]), parts)
+          # a stage no rank's minibatch holds takes no optimiser step, as in one process (its grads stay None)
+          used = {st for rank_counts in host for st, _, _ in _parts(rank_counts[: len(_STAGES)], lo, hi)}
+          self._minibatch_step(batch.take(order[lo:hi]), parts, [s for s in _STAGES if s not in used])
     mean = self._loss_sum / max(cfg.passes * num_minibatches, 1)
     return dict(zip(_LOSSES, mean.unbind(), strict=True))
 
@@ -360,11 +360,12 @@ class BodyGenPPO:
     if self.graphs is not None:
       self.graphs.clear()
 
-  def _minibatch_step(self, mb: Batch, parts: Parts) -> None:
+  def _minibatch_step(self, mb: Batch, parts: Parts, idle: list[int] = ()) -> None:
     """One critic and one actor step on `mb`, whose states [a, b) are in stage st for each (st, a, b) of `parts`;
-    adds (policy loss, value loss, entropy, clip fraction) to `_loss_sum`. No host sync."""
+    adds (policy loss, value loss, entropy, clip fraction) to `_loss_sum`. No host sync. The networks of the `idle`
+    stages (no rank's minibatch holds them) take no optimiser step."""
     rows = self.obs_norm(mb.rows)
-    value_loss = self._critic_step(mb, rows, parts)
+    value_loss = self._critic_step(mb, rows, parts, [p for s in idle for p in self.critic.stage_parameters(s)])
     actions = (mb.topology, mb.attributes, mb.control)
     log_probs, entropies = [], []
     with self.autocast():
@@ -377,7 +378,7 @@ class BodyGenPPO:
     ratio = (torch.cat(log_probs) - mb.log_prob).exp()
     clipped = ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip)
     loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
-    _step(self.policy_opt, loss, self.cfg.grad_clip)
+    _step(self.policy_opt, loss, self.cfg.grad_clip, [p for s in idle for p in self.policy.stage_parameters(s)])
     clip_fraction = ((ratio - 1.0).abs() > self.cfg.clip).float().mean()
     self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
 
@@ -387,7 +388,7 @@ class BodyGenPPO:
       return self._compiled
     return self.policy.stage_log_prob, self.critic.stage_value
 
-  def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts) -> torch.Tensor:
+  def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts, idle: list[torch.Tensor]) -> torch.Tensor:
     with self.autocast():
       pred = torch.cat(
         [
@@ -398,17 +399,29 @@ class BodyGenPPO:
         ]
       )
     loss = (pred - mb.target).pow(2).mean()
-    _step(self.value_opt, loss, self.cfg.grad_clip)
+    _step(self.value_opt, loss, self.cfg.grad_clip, idle)
     return loss
 
 
-def _step(optimiser: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float) -> None:
+def _parts(counts: list[int], lo: int, hi: int) -> Parts:
+  """(stage, a, b) of each stage holding states [a, b) of the minibatch [lo, hi) of a stage-ordered batch with
+  `counts` states per stage."""
+  starts = [sum(counts[:s]) for s in _STAGES]
+  parts = [(st, max(lo, starts[st]) - lo, min(hi, starts[st] + counts[st]) - lo) for st in _STAGES]
+  return [(st, a, b) for st, a, b in parts if b > a]
+
+
+def _step(optimiser: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float, idle: list[torch.Tensor]) -> None:
   """Backward of `loss`, the gradients of the optimiser's (one group of) parameters averaged over ranks and
-  norm-clipped, then one optimiser step. The group's parameter list is reused, not rebuilt from the module tree."""
+  norm-clipped, then one optimiser step. The group's parameter list is reused, not rebuilt from the module tree.
+  `idle` parameters, which no rank's loss used, get no gradient and so no Adam step (as in one process), although
+  the all-reduce gave them zeros."""
   params = optimiser.param_groups[0]["params"]
   optimiser.zero_grad(set_to_none=True)
   loss.backward()
   distributed.average_gradients(params)
+  for p in idle:
+    p.grad = None
   torch.nn.utils.clip_grad_norm_(params, grad_clip)
   optimiser.step()
 
