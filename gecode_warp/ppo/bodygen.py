@@ -330,9 +330,7 @@ class BodyGenPPO:
         if self.graphs is not None and len(parts) == 1:
           self.graphs.run(parts[0][0], batch, order[lo:hi])
         else:
-          # a stage no rank's minibatch holds takes no optimiser step, as in one process (its grads stay None)
-          used = {st for rank_counts in host for st, _, _ in _parts(rank_counts[: len(_STAGES)], lo, hi)}
-          self._minibatch_step(batch.take(order[lo:hi]), parts, [s for s in _STAGES if s not in used])
+          self._minibatch_step(batch.take(order[lo:hi]), parts, _idle_stages(host, lo, hi))
     mean = self._loss_sum / max(cfg.passes * num_minibatches, 1)
     return dict(zip(_LOSSES, mean.unbind(), strict=True))
 
@@ -409,6 +407,15 @@ def _parts(counts: list[int], lo: int, hi: int) -> Parts:
   starts = [sum(counts[:s]) for s in _STAGES]
   parts = [(st, max(lo, starts[st]) - lo, min(hi, starts[st] + counts[st]) - lo) for st in _STAGES]
   return [(st, a, b) for st, a, b in parts if b > a]
+
+
+def _idle_stages(host: list[list[int]], lo: int, hi: int) -> list[int]:
+  """Under torch.distributed, the stages no rank's minibatch [lo, hi) holds (`host`: every rank's stage counts
+  first): they take no optimiser step, as in one process, where their gradients stay None. [] in one process."""
+  if not distributed.active():
+    return []
+  used = {st for counts in host for st, _, _ in _parts(counts[: len(_STAGES)], lo, hi)}
+  return [s for s in _STAGES if s not in used]
 
 
 def _step(optimiser: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: float, idle: list[torch.Tensor]) -> None:
