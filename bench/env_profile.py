@@ -24,12 +24,12 @@ from collections import Counter
 
 import torch
 import warp as wp
-from torch.autograd import DeviceType
 from torch.profiler import ProfilerActivity, profile
 
 wp.config.log_level = wp.LOG_WARNING
 
 from env_throughput import NUM_ACTION_SETS, RawReplay, random_actions, record_window, sync  # noqa: E402
+from profiler_time import self_us  # noqa: E402
 
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv  # noqa: E402
@@ -40,12 +40,7 @@ def event_us(events, cuda: bool) -> Counter:
   memcpy and memset once; a CPU op's self device time is its kernels' again), else the self CPU time of every op."""
   times = Counter()
   for e in events:
-    if cuda:
-      if e.device_type != DeviceType.CUDA or e.is_user_annotation:
-        continue
-      t = e.self_device_time_total  # a device event's own duration
-    else:
-      t = e.self_cpu_time_total
+    t = self_us(e, cuda)
     if t > 0:
       times[e.key] += t
   return times

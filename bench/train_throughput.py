@@ -45,11 +45,10 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-from gecode_warp import distributed  # noqa: E402
 from gecode_warp.config import PPOConfig, TrainConfig  # noqa: E402
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.ppo.bodygen import BodyGenPPO  # noqa: E402
-from gecode_warp.train import Trainer  # noqa: E402
+from gecode_warp.train import Trainer, add_pending, pending_totals  # noqa: E402
 
 
 def sync(device: torch.device) -> None:
@@ -66,13 +65,12 @@ def dynamo_graphs() -> int:
   return int(counters["stats"]["unique_graphs"])
 
 
-def log_transfer(stats: dict[str, torch.Tensor], losses: dict[str, torch.Tensor]) -> list[float]:
-  """The logging work of one epoch of `Trainer.train` with `log_every` 1: pending sums, then one host transfer."""
+def log_transfer(stats: dict[str, torch.Tensor], losses: dict[str, torch.Tensor]) -> dict[str, float]:
+  """The logging work of one epoch of `Trainer.train` with `log_every` 1: the window's sums, then their one host
+  transfer."""
   pending: dict[str, torch.Tensor] = {}
-  for k, v in {**stats, **losses}.items():
-    pending[k] = pending.get(k, torch.zeros((), device=v.device)) + v
-  totals = distributed.all_reduce_sum(torch.stack([pending[k] for k in pending]))
-  return totals.cpu().tolist()  # the one transfer
+  add_pending(pending, {**stats, **losses})
+  return pending_totals(pending)
 
 
 def epoch(ppo: BodyGenPPO) -> None:

@@ -30,13 +30,14 @@ import time
 
 import torch
 import warp as wp
-from torch.autograd import DeviceType
 from torch.profiler import ProfilerActivity, profile
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils._pytree import tree_flatten
 from torch.utils.flop_counter import FlopCounterMode
 
 wp.config.log_level = wp.LOG_WARNING
+
+from profiler_time import self_us  # noqa: E402  (bench/ is on the script's path)
 
 from gecode_warp.config import PPOConfig  # noqa: E402
 from gecode_warp.devices import default_device  # noqa: E402
@@ -49,17 +50,6 @@ def sync(device: torch.device) -> None:
     torch.cuda.synchronize(device)
 
 
-def update_orders(ppo: BodyGenPPO, batch: Batch) -> list[torch.Tensor]:
-  """The `passes` stage-ordered shuffles of `batch` that `BodyGenPPO.update` steps through (invalid states last),
-  drawn from the global generator as the update draws them."""
-  key = torch.where(batch.valid, batch.stage, 3)
-  orders = []
-  for _ in range(ppo.cfg.passes):
-    perm = torch.randperm(key.shape[0], device=key.device)
-    orders.append(perm[torch.sort(key[perm], stable=True).indices])
-  return orders
-
-
 def stage_minibatch(batch: Batch, order: torch.Tensor, stage: int, size: int) -> Batch | None:
   """The first minibatch of the update's shuffle `order` whose `size` states are all in `stage` (None if none is)."""
   counts = torch.bincount(torch.where(batch.valid, batch.stage, 3), minlength=4).tolist()
@@ -68,15 +58,8 @@ def stage_minibatch(batch: Batch, order: torch.Tensor, stage: int, size: int) ->
   return batch.take(order[lo : lo + size]) if lo + size <= start + counts[stage] else None
 
 
-def update_capacity(ppo: BodyGenPPO, batch: Batch, orders: list[torch.Tensor]) -> int:
-  """The packed rows `BodyGenPPO.update` would size its steps by on `batch` shuffled by `orders`: the most valid rows
-  of any minibatch of all its passes (`_row_capacity`; `_set_capacity` rounds it up to a multiple of the minibatch
-  size)."""
-  return int(ppo._row_capacity(batch, orders))
-
-
 def use_layout(ppo: BodyGenPPO, capacity: int, layout: str) -> None:
-  """Set the learner's row capacity: None (padded) or `capacity` (packed, from `update_capacity`) rounded up as the
+  """Set the learner's row capacity: None (padded) or `capacity` (packed, `BodyGenPPO._row_capacity`) rounded up as the
   update rounds it."""
   ppo._capacity = None
   if layout == "packed":
@@ -148,14 +131,8 @@ def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str, 
     for _ in range(steps):
       ppo._minibatch_step(mb, parts)
     sync(mb.stage.device)
-  if cuda:  # device-side events only (kernels, copies, fills), as torch's `_build_table` sums them: an operator's
-    # self device time is that of the kernels it launched, which are events of their own too
-    keep = lambda e: e.device_type == DeviceType.CUDA and not e.is_user_annotation  # noqa: E731
-    self_time = lambda e: e.self_device_time_total  # noqa: E731
-  else:  # operators' self CPU time (children excluded)
-    keep = lambda e: True  # noqa: E731
-    self_time = lambda e: e.self_cpu_time_total  # noqa: E731
-  events = [e for e in prof.key_averages() if keep(e) and self_time(e) > 0]
+  self_time = lambda e: self_us(e, cuda)  # noqa: E731  (each kernel once)
+  events = [e for e in prof.key_averages() if self_time(e) > 0]
   events.sort(key=self_time, reverse=True)
   total = sum(self_time(e) for e in events)
   lines = [f"| kernel ({'device' if cuda else 'cpu'} self time) | calls/step | ms/step | share |", "|---|---|---|---|"]
@@ -197,10 +174,10 @@ def main() -> None:
   sync(env.device)
   build_s = time.perf_counter() - t0
   name = torch.cuda.get_device_name(env.device) if env.device.type == "cuda" else "cpu"
-  orders = update_orders(ppo, batch)  # the update's shuffles: its minibatches and the row capacity they need
+  _, orders = ppo.stage_orders(batch)  # the update's shuffles: its minibatches and the row capacity they need
   minibatches = {st: stage_minibatch(batch, orders[0], st, args.minibatch) for st in range(3)}
   steps_per_update = ppo.cfg.passes * (int(batch.valid.sum()) // args.minibatch)
-  capacity = update_capacity(ppo, batch, orders)  # the packed steps' row slots, as the update sizes them
+  capacity = int(ppo._row_capacity(batch, orders))  # the packed steps' row slots, as the update sizes them
   use_layout(ppo, capacity, "packed")
   slots = {"padded": args.minibatch * env.num_limbs, "packed": ppo._capacity}
   mean_rows = batch.valid_rows[batch.valid].sum(1).float().mean().item()

@@ -57,6 +57,19 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
   return dataclasses.replace(cfg, device=device, num_worlds=worlds, gecode=gecode)
 
 
+def add_pending(pending: dict[str, torch.Tensor], values: dict[str, torch.Tensor]) -> None:
+  """Add an epoch's device scalars (episode stats, losses) to the logging window's sums, on the device."""
+  for k, v in values.items():
+    pending[k] = pending.get(k, torch.zeros((), device=v.device)) + v
+
+
+def pending_totals(pending: dict[str, torch.Tensor]) -> dict[str, float]:
+  """The window's sums over all ranks, in one host transfer."""
+  keys = list(pending)
+  totals = distributed.all_reduce_sum(torch.stack([pending[k] for k in keys]))
+  return dict(zip(keys, totals.cpu().tolist(), strict=True))
+
+
 def _to_cpu(obj):
   """`obj` with every tensor moved to the CPU (checkpoints and cross-rank gathers)."""
   if isinstance(obj, torch.Tensor):
@@ -241,12 +254,9 @@ class Trainer:
       self.interactions += per_epoch
       steps_since += per_epoch
       epochs_since += 1
-      for k, v in {**stats, **losses}.items():
-        pending[k] = pending.get(k, torch.zeros((), device=v.device)) + v
+      add_pending(pending, {**stats, **losses})
       if self.epoch % cfg.log_every == 0 or self.epoch == epochs:
-        keys = list(pending)
-        totals = distributed.all_reduce_sum(torch.stack([pending[k] for k in keys]))  # episode stats of all ranks
-        values = dict(zip(keys, totals.cpu().tolist(), strict=True))  # one transfer
+        values = pending_totals(pending)
         # losses: mean over ranks and over the window's epochs (fewer than log_every at the end or after a resume)
         values = {k: v if k in stats else v / (world * epochs_since) for k, v in values.items()}
         elapsed = time.perf_counter() - t_log

@@ -308,11 +308,7 @@ class BodyGenPPO:
     """`passes` passes of stage-ordered minibatches; returns device scalars (mean losses)."""
     cfg = self.cfg
     dev = batch.stage.device
-    key = torch.where(batch.valid, batch.stage, len(_STAGES))
-    orders = []  # every pass's shuffle, ordered by stage
-    for _ in range(cfg.passes):
-      perm = torch.randperm(key.shape[0], device=dev)
-      orders.append(perm[torch.sort(key[perm], stable=True).indices])
+    key, orders = self.stage_orders(batch)
     needed = [torch.bincount(key, minlength=len(_STAGES) + 1)[: len(_STAGES)]]
     if cfg.pack_rows:
       needed.append(self._row_capacity(batch, orders)[None])
@@ -333,6 +329,16 @@ class BodyGenPPO:
           self._minibatch_step(batch.take(order[lo:hi]), parts, _idle_stages(host, lo, hi))
     mean = self._loss_sum / max(cfg.passes * num_minibatches, 1)
     return dict(zip(_LOSSES, mean.unbind(), strict=True))
+
+  def stage_orders(self, batch: Batch) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """(key [M] int64: each state's stage, 3 for invalid ones; every pass's shuffle of the batch, stably ordered by
+    key), drawn from the global generator."""
+    key = torch.where(batch.valid, batch.stage, len(_STAGES))
+    orders = []
+    for _ in range(self.cfg.passes):
+      perm = torch.randperm(key.shape[0], device=key.device)
+      orders.append(perm[torch.sort(key[perm], stable=True).indices])
+    return key, orders
 
   def _row_capacity(self, batch: Batch, orders: list[torch.Tensor]) -> torch.Tensor:
     """[] int64: the most valid rows any minibatch of these orders holds (an upper bound for every step's states)."""
