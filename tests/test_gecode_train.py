@@ -1,14 +1,21 @@
 """A short GeCode run: RAE encoder, Morphogene-conditioned training, anchor logs, exact resume."""
 
+import dataclasses
 import json
 import shutil
 
 import pytest
 import torch
+from test_host_sync import HostSyncGuard
 
 from gecode_warp.cli import parse_config
-from gecode_warp.config import TrainConfig
+from gecode_warp.config import PPOConfig, TrainConfig
+from gecode_warp.env import CoDesignEnv
+from gecode_warp.morphogene.genes import MorphogeneConfig, proximity_hit
+from gecode_warp.morphogene.rae import MorphologyEncoder, RAEConfig, load_encoder
+from gecode_warp.ppo.gecode import GeCodePPO
 from gecode_warp.rae import main as rae_main
+from gecode_warp.tasks import get_task
 from gecode_warp.train import CHECKPOINT, Trainer, _finish
 from gecode_warp.train import main as train_main
 
@@ -112,12 +119,6 @@ def test_ablation_flags_and_missing_encoder(encoder, tmp_path, monkeypatch, caps
 def test_each_episode_keeps_the_gene_it_drew(encoder):
   """An episode is conditioned on the Morphogene vector it drew for its whole length [13.3], though its anchor moves
   meanwhile (here: by hand, as an epoch's update would); its hit is judged against that vector when it commits."""
-  from gecode_warp.config import PPOConfig
-  from gecode_warp.env import CoDesignEnv
-  from gecode_warp.morphogene.genes import MorphogeneConfig, proximity_hit
-  from gecode_warp.morphogene.rae import load_encoder
-  from gecode_warp.ppo.gecode import GeCodePPO
-
   env = CoDesignEnv("cheetah", 6)
   ppo = GeCodePPO(env, PPOConfig(batch=60, minibatch=32, passes=1), load_encoder(encoder), MorphogeneConfig())
   env.reset()
@@ -133,14 +134,6 @@ def test_each_episode_keeps_the_gene_it_drew(encoder):
 
 
 def test_gecode_rollout_and_gene_update_make_no_host_round_trip(encoder):
-  from test_host_sync import HostSyncGuard
-
-  from gecode_warp.config import PPOConfig
-  from gecode_warp.env import CoDesignEnv
-  from gecode_warp.morphogene.genes import MorphogeneConfig
-  from gecode_warp.morphogene.rae import load_encoder
-  from gecode_warp.ppo.gecode import GeCodePPO
-
   env = CoDesignEnv("cheetah", 6)
   ppo = GeCodePPO(env, PPOConfig(batch=60, minibatch=32, passes=1), load_encoder(encoder), MorphogeneConfig(min_hits=1))
   assert ppo.gene_cfg.window_steps == ppo.pool.cfg.window_steps == 60  # one epoch: horizon 10 x 6 worlds
@@ -153,3 +146,24 @@ def test_gecode_rollout_and_gene_update_make_no_host_round_trip(encoder):
     ppo.build_batch()
     stats = ppo.end_epoch()
   assert stats["alive"].shape == () and 1 <= float(stats["alive"]) <= 5
+
+
+def test_the_proximity_bonus_goes_to_design_targets_not_to_the_pool():
+  """With tau_sim = -1 every committed design hits its gene. Each finished episode's design states train on its task
+  return (its rewards in the rollout, summed) + lambda_hit, while the pool's episode returns, which rank the anchors,
+  are the task returns alone [13.4]."""
+  n = 4
+  env = CoDesignEnv(dataclasses.replace(get_task("cheetah"), max_control_steps=2), n, seed=0)
+  untrained = MorphologyEncoder(env.num_limbs, RAEConfig(), "cheetah").eval().requires_grad_(False)
+  ppo = GeCodePPO(env, PPOConfig(batch=n * 8, minibatch=32, passes=1), untrained, MorphogeneConfig(tau_sim=-1.0))
+  env.reset()
+  ppo.collect()  # 8 steps: one whole episode per world (6 design + 2 control steps)
+  s, ep, d = ppo.store, ppo.episodes, ppo.design
+  assert ep["hit"][ep["done"]].all()
+  assert s["done"][-1].all() and not s["done"][:-1].any()
+  returns = s["reward"].sum(0)  # [N] each world's episode: the whole rollout
+  assert returns.abs().max() < 100  # the bonus stands out
+  torch.testing.assert_close(ep["return"][-1], returns)
+  # the episode's design states, in slot 0 of their world's buffer
+  assert d.ready[:, 0].all() and not d.ready[:, 1:].any()
+  torch.testing.assert_close(d.target[:, 0], (returns + 1000.0)[:, None].expand(n, d.num_steps))

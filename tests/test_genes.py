@@ -145,3 +145,32 @@ def test_anchors_are_judged_once_the_window_holds_its_transitions():
     MorphogeneConfig(window_steps=-1)
   with pytest.raises(ValueError, match="resolved window_steps"):
     MorphogenePool(genes, MorphogeneConfig(num_genes=5, window_steps=None))
+
+
+def test_q_averages_the_hits_an_anchor_has_and_p_divides_it_by_the_temperature():
+  """q_i is the mean of anchor i's top-N hit returns, over the hits it has when fewer than N; p = softmax(q / T).
+  Anchor 0: hits 10, 8, 6 -> top 2 -> q_0 = 9; anchor 1: a single hit 4 -> q_1 = 4 (not 4 / 2). With T = 2:
+  p = softmax(4.5, 2), p_0 = 1 / (1 + e^-2.5)."""
+  cfg = MorphogeneConfig(num_genes=2, min_hits=1, top_n=2, temperature=2.0, window_steps=0)
+  pool = MorphogenePool(torch.eye(2), cfg)
+  gi = torch.tensor([0, 0, 0, 1])
+  every = torch.ones(4, dtype=torch.bool)
+  out = pool.update(gi, torch.eye(2)[gi], torch.tensor([10.0, 8.0, 6.0, 4.0]), torch.full((4,), 30), every, every)
+  assert out["judged"].item() and pool.alive.tolist() == [True, True]
+  torch.testing.assert_close(out["q"], torch.tensor([9.0, 4.0]))
+  p0 = 1.0 / (1.0 + math.exp(-2.5))
+  torch.testing.assert_close(pool.probs, torch.tensor([p0, 1.0 - p0]))
+  assert pool.probs[0].item() == pytest.approx(0.924142, abs=1e-6)
+
+
+def test_when_every_anchor_misses_h_min_the_best_ranked_one_survives():
+  """Three anchors with one hit each (returns 1, 9, 50) and H_min 5: none has enough hits, so the one with the most
+  hits is kept, ties broken by the higher q: anchor 2 (q = 50), which then has p = 1."""
+  cfg = MorphogeneConfig(num_genes=3, min_hits=5, top_n=2, window_steps=0)
+  pool = MorphogenePool(torch.eye(3), cfg)
+  gi = torch.arange(3)
+  every = torch.ones(3, dtype=torch.bool)
+  out = pool.update(gi, torch.eye(3), torch.tensor([1.0, 9.0, 50.0]), torch.full((3,), 30), every, every)
+  assert out["judged"].item() and out["hits"].tolist() == [1, 1, 1]
+  assert pool.alive.tolist() == [False, False, True] and out["eliminated"].tolist() == [True, True, False]
+  assert pool.probs.tolist() == [0.0, 0.0, 1.0] and pool.best() == 2

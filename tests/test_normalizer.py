@@ -33,3 +33,13 @@ def test_return_scale_divides_by_std_only():
   identical = ReturnScale()
   identical.update(torch.full((6,), 1000.0))
   assert identical.std.item() > 100.0  # a few identical targets do not collapse the scale
+
+
+def test_observations_far_from_the_mean_are_clipped_to_ten_stds():
+  """99 zeros and a one: mean 0.01, variance 0.01 - 0.01^2 = 0.0099. 1000 is (1000 - 0.01) / 0.0995 ~ 1e4 stds
+  out, clipped to +10 (-1000 to -10); 0.5 is (0.5 - 0.01) / sqrt(0.0099) ~ 4.92 stds, inside the clip."""
+  norm = ObservationNorm(1)
+  norm.update(torch.tensor([[0.0]] * 99 + [[1.0]]))
+  torch.testing.assert_close(norm.var, torch.tensor([0.0099], dtype=torch.float64))
+  out = norm(torch.tensor([[1000.0], [-1000.0], [0.5]]))
+  torch.testing.assert_close(out[:, 0], torch.tensor([10.0, -10.0, 0.49 / np.sqrt(0.0099)], dtype=torch.float32))

@@ -1,5 +1,7 @@
 """MoSAT stack and BodyGen networks [12.2]: shapes, padding, equivariance, log-probabilities, sampling, sizes."""
 
+import math
+
 import pytest
 import torch
 from torch.distributions import Categorical, Normal
@@ -126,6 +128,37 @@ def test_log_prob_and_entropy_by_hand():
   expected_h = torch.stack([topo.entropy().sum(), attr.entropy().sum(), ctrl.entropy().sum()])
   torch.testing.assert_close(policy.log_prob(obs, index, valid, stage, actions), expected_lp)
   torch.testing.assert_close(policy.entropy(obs, index, valid, stage), expected_h)
+
+
+def test_stage_entropy_sums_over_the_valid_limbs_only():
+  """`stage_log_prob`'s entropy (the minibatch steps' entropy) of a padded batch (2 and 1 valid limbs of 3), per
+  stage, against the formulas summed over the valid limbs: Gaussian 0.5 log(2 pi e sigma^2) = 0.5 log(2 pi e) +
+  log sigma per dimension (5 attribute dimensions with their own log-stds, 1 control), categorical -sum p log p."""
+  obs, index, _, _ = batch(b=2, n=3, seed=5)
+  valid = torch.tensor([[True, True, False], [True, False, False]])
+  index = torch.where(valid, index, 0)
+  policy, _ = nets()
+  log_std = [-1.0, -0.5, 0.0, 0.5, 1.0]
+  with torch.no_grad():
+    policy.attribute_log_std.copy_(torch.tensor(log_std))
+    policy.control_log_std.fill_(0.3)
+  limbs = torch.tensor([2.0, 1.0], dtype=torch.float64)
+  half_log_2pie = 0.5 * math.log(2 * math.pi * math.e)
+  attribute = limbs * sum(half_log_2pie + s for s in log_std)
+  control = limbs * (half_log_2pie + 0.3)
+  with torch.no_grad():
+    logits = policy.topology_head(policy.topology(policy.design_rows(obs), index, valid))
+  p = logits.softmax(-1)
+  topology = (-(p * p.log()).sum(-1) * valid).sum(1)
+  actions = (
+    torch.zeros(2, 3, dtype=torch.int64),
+    torch.zeros(2, 3, 5, dtype=torch.float64),
+    torch.zeros(2, 3, dtype=torch.float64),
+  )
+  for stage, expected in enumerate((topology, attribute, control)):
+    with torch.no_grad():
+      _, entropy = policy.stage_log_prob(stage, obs, index, valid, actions[stage])
+    torch.testing.assert_close(entropy, expected)
 
 
 def test_deterministic_sampling_is_mode():

@@ -130,6 +130,20 @@ def test_tree_triplet_loss_by_hand():
   assert tree_triplet_loss(unit, anchors[:1], candidates, ted_self, 0.2).item() == pytest.approx(0.0)
 
 
+def test_code_regulariser_is_the_batch_mean_of_squared_code_norms():
+  """L_reg = ||z_morph||_2^2 (eq. rae-objective), averaged over the batch: codes (1, 2, 3) and (0, 0, 2) give
+  (14 + 4) / 2 = 9 (a mean over all code entries would give 18 / 6 = 3)."""
+  z = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 2.0]])
+  vec, presence = torch.zeros(2, 4, MORPH_DIM), torch.ones(2, 4, dtype=torch.bool)
+
+  def model(vec, presence):  # the RAE's (code, reconstruction, presence logits), fixed
+    return z, vec, torch.zeros(presence.shape)
+
+  classes = torch.zeros(2, dtype=torch.int64)  # one topology class: no tree-edit distance to compute
+  out = rae_losses(model, RAEConfig(), vec, presence, classes, TreeDistanceTable(["unused"]))
+  assert out["reg"].item() == pytest.approx(9.0)
+
+
 # --------------------------------------------------------------------------------------- metrics
 def test_topology_1nn_and_spearman_by_hand():
   z = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0], [0.1, 0.9], [-1.0, 0.05]])

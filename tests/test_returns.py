@@ -23,6 +23,20 @@ def test_gae_bootstraps_truncation_not_termination():
   torch.testing.assert_close(target, value + expected)
 
 
+def test_a_truncated_row_cuts_the_recursion_it_bootstraps():
+  """Row 0 is truncated (done, not terminated): it bootstraps on V' of its final observation, and row 1 belongs to
+  the next episode, so its advantage does not flow back. delta = (1 + 0.9 * 5, 1 + 0.9 * 0) = (5.5, 1):
+  A_1 = 1, A_0 = delta_0 = 5.5 (carrying A_1 over the episode end would give 5.5 + 0.9 * 0.5 * 1 = 5.95)."""
+  reward = torch.ones(2, 1)
+  value = torch.zeros(2, 1)
+  next_value = torch.tensor([[5.0], [0.0]])
+  terminated = torch.zeros(2, 1, dtype=torch.bool)
+  done = torch.tensor([[True], [False]])
+  adv, target = control_gae(reward, value, next_value, terminated, done, 0.9, 0.5)
+  torch.testing.assert_close(adv, torch.tensor([[5.5], [1.0]]))
+  torch.testing.assert_close(target, torch.tensor([[5.5], [1.0]]))  # V + A with V = 0
+
+
 def test_gae_crosses_the_rollout_boundary_with_the_next_value():
   reward = torch.ones(2, 1)
   value = torch.zeros(2, 1)

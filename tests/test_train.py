@@ -1,5 +1,6 @@
 """A short CPU training run, its artefacts, exact resume and deterministic evaluation."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -9,7 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from gecode_warp.config import TrainConfig
+from gecode_warp import train
+from gecode_warp.config import PPOConfig, TrainConfig
 from gecode_warp.train import CHECKPOINT, Trainer, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -176,3 +178,31 @@ def test_paper_variant_trains_the_papers_task(tmp_path):
   assert paper.env.spec.timestep * paper.env.spec.frame_skip == pytest.approx(0.04)
   assert paper.env.spec.height_reference == "ground"
   assert paper.spec is paper.env.spec
+
+
+def test_checkpoint_restores_the_design_buffer_slots(tmp_path, monkeypatch):
+  """After a rollout in which every world finished an episode (truncated after 3 control steps) and started the next,
+  the waiting design transitions (slots, filled, ready, targets) survive a `state_dict` / `load_state_dict` round
+  trip into a fresh trainer: each world's next episode keeps writing its own slot."""
+  short = dataclasses.replace(train.get_task("cheetah"), max_control_steps=3)
+  monkeypatch.setattr(train, "get_task", lambda name: short)
+  cfg = TrainConfig(
+    algo="bodygen",
+    task="cheetah",
+    num_worlds=4,
+    ppo=PPOConfig(batch=40, minibatch=32, passes=1),
+    seed=3,
+    device="cpu",
+    run_dir=str(tmp_path),
+  )
+  trainer = Trainer(cfg)
+  trainer.env.reset()
+  trainer.ppo.collect()  # 10 steps: a 9-step episode per world, then the next one's first design step
+  before = trainer.ppo.design
+  assert (before.slot > 0).all() and before.ready.any() and before.filled.any()
+  resumed = Trainer(cfg)
+  resumed.load_state_dict(trainer.state_dict())
+  for k in ("slot", "filled", "ready", "target"):
+    assert torch.equal(getattr(resumed.ppo.design, k), getattr(before, k)), k
+  for k, v in before.data.items():
+    assert torch.equal(resumed.ppo.design.data[k], v), k
