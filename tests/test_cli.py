@@ -50,6 +50,8 @@ def test_help_lists_every_field(capsys):
     (["--gecode.lambda-hit", "inf"], "GeCodeConfig.lambda_hit must be >= 0, got inf"),
     (["--gecode.eta", "0"], "GeCodeConfig.eta must be in (0, 1], got 0.0"),
     (["--gecode.window-steps=-1"], "GeCodeConfig.window_steps must be None or >= 0, got -1"),
+    (["--gecode.temperature", "0"], "GeCodeConfig.temperature must be > 0, got 0.0"),
+    (["--ppo.clip", "0"], "PPOConfig.clip must be > 0, got 0.0"),
   ],
 )
 def test_out_of_range_values_are_usage_errors(capsys, argv, message):
@@ -70,3 +72,5 @@ def test_configs_reject_bad_values_when_built_in_code():
     RAEConfig(heads=3)
   with pytest.raises(ValueError, match=r"RAERunConfig.eval_size must be >= 2"):
     RAERunConfig(eval_size=1)
+  with pytest.raises(ValueError, match=r"RAERunConfig.spearman_pairs must be >= 1, got 0"):
+    RAERunConfig(spearman_pairs=0)

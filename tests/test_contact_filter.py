@@ -31,15 +31,17 @@ def set_pose(spec, qpos, x, z):
 
 
 def c_contacts(native, spec, x, z):
+  """MuJoCo C's contacts of the pose: sorted distances and (distance, position) pairs."""
   data = mujoco.MjData(native)
   data.qpos[:] = native.qpos0
   set_pose(spec, data.qpos, x, z)
   mujoco.mj_forward(native, data)
-  return sorted(round(c.dist, 6) for c in data.contact[: data.ncon])
+  return [(c.dist, np.array(c.pos)) for c in data.contact[: data.ncon]]
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
-def test_heightfield_contact_distance_matches_mujoco(name):
+def warp_contacts(name):
+  """The task's initial design in one mujoco_warp world per pose of CASES, contact filter installed, after one
+  forward: the model, the per-world poses and the kept contacts (world, distance, position, normal z)."""
   space = DesignSpace(name)
   native = mujoco.MjModel.from_xml_string(export_mjcf(space, space.initial(1)))
   poses = CASES[name]
@@ -52,13 +54,20 @@ def test_heightfield_contact_distance_matches_mujoco(name):
     set_pose(space.spec, qpos[w], x, z)
   mjw.forward(m, d)
   n = int(wp.to_torch(d.nacon)[0])
-  world = wp.to_torch(d.contact.worldid)[:n]
-  dist = wp.to_torch(d.contact.dist)[:n]
   kept = (wp.to_torch(d.contact.type)[:n] & 1) == 1
-  normal_z = wp.to_torch(d.contact.frame)[:n, 0, 2]
+  world = wp.to_torch(d.contact.worldid)[:n][kept]
+  dist = wp.to_torch(d.contact.dist)[:n][kept]
+  pos = wp.to_torch(d.contact.pos)[:n][kept]
+  normal_z = wp.to_torch(d.contact.frame)[:n, 0, 2][kept]
+  return space, native, poses, world, dist, pos, normal_z
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_heightfield_contact_distance_matches_mujoco(name):
+  space, native, poses, world, dist, _, normal_z = warp_contacts(name)
   for w, (x, z) in enumerate(poses):
-    ours = dist[(world == w) & kept]
-    ref = c_contacts(native, space.spec, x, z)
+    ours = dist[world == w]
+    ref = sorted(round(r, 6) for r, _ in c_contacts(native, space.spec, x, z))
     if not ref:
       assert ours.numel() == 0
       continue
@@ -66,4 +75,21 @@ def test_heightfield_contact_distance_matches_mujoco(name):
     # mujoco_warp keeps duplicates C merges (or the reverse); every kept distance is one of C's
     for value in ours.tolist():
       assert min(abs(value - r) for r in ref) < 2e-5, (w, ours.tolist(), ref)
-    assert (normal_z[(world == w) & kept].abs() > 0.9).all()
+    assert (normal_z[world == w].abs() > 0.9).all()
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_heightfield_contact_position_matches_mujoco(name):
+  """Each kept contact's height is that of C's nearest contact (by distance and position): the filter moves the point
+  along the (vertical) normal by the heightfield's margin shift as well (0.25 x margin off when uncorrected). Along
+  the surface the two collision routines may pick different points of a flat contact patch."""
+  space, native, poses, world, dist, pos, _ = warp_contacts(name)
+  checked = 0
+  for w, (x, z) in enumerate(poses):
+    ref = c_contacts(native, space.spec, x, z)
+    for i in torch.nonzero(world == w).flatten().tolist():
+      ours = pos[i].double().numpy()
+      _, near = min(ref, key=lambda r: abs(r[0] - float(dist[i])) + np.abs(r[1] - ours).sum())
+      assert abs(near[2] - ours[2]) < 2e-5, (w, ours, near)
+      checked += 1
+  assert checked >= 1

@@ -22,6 +22,7 @@ from gecode_warp.morphogene.rae import (
   rae_losses,
   save_encoder,
   spearman_correlation,
+  spearman_latent_ted,
   topology_1nn,
   topology_contrastive_loss,
   train_rae,
@@ -160,6 +161,22 @@ def test_topology_1nn_and_spearman_by_hand():
   assert spearman_correlation(x, y) == pytest.approx(stats.spearmanr(x, y).statistic, abs=1e-12)
 
 
+def test_spearman_latent_ted_ranks_cosine_distance_against_tree_edit_distance():
+  """Three designs at angles -0.5, 0, 0.5 rad: the pairs (0, 1) and (1, 2) are 1 - cos(0.5) = 0.122 apart in the
+  latent and 1 edit apart, the pair (0, 2) 1 - cos(1) = 0.460 and 2 edits: distance ranks agree, rho = 1."""
+  th = torch.tensor([-0.5, 0.0, 0.5])
+  z = torch.stack([th.cos(), th.sin()], 1)
+  codes = ["()", "(())", "((()))"]
+  assert spearman_latent_ted(z, codes, 200, torch.Generator().manual_seed(0)) == pytest.approx(1.0)
+
+
+def test_spearman_latent_ted_draws_distinct_pairs_only():
+  """Two designs: every pair i != j is the same pair (latent distance 1, tree-edit distance 2), so both samples are
+  constant and the correlation is nan (a self pair would add distance 0 to both)."""
+  z = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+  assert math.isnan(spearman_latent_ted(z, ["()", "((()))"], 100, torch.Generator().manual_seed(0)))
+
+
 # -------------------------------------------------------------------------------------- training
 def test_short_training_lowers_the_loss_and_gives_metrics(walker):
   space, generator, data, model, history = walker
@@ -228,6 +245,8 @@ def test_cli_end_to_end(tmp_path, capsys):
   assert metrics["task"] == "glider-regular" and len(metrics["history"]) == 2
   assert metrics["config"]["use_tree_loss"] is False and metrics["config"]["epochs"] == 2
   assert set(metrics["final_losses"]) == {"total", "attr", "mask", "reg", "topo", "tree"}
+  last = {k: v for k, v in metrics["history"][-1].items() if k not in ("epoch", "seconds")}
+  assert metrics["final_losses"] == last  # the last epoch's losses, not the first's
   assert 0.0 <= metrics["eval"]["topology_1nn"] <= 1.0
   encoder = load_encoder(out / "encoder.pt")
   assert encoder.task == "glider-regular" and not encoder.config.use_tree_loss

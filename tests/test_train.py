@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from gecode_warp import train
 from gecode_warp.config import PPOConfig, TrainConfig
@@ -101,17 +103,41 @@ def test_eval_under_torchrun_is_a_usage_error(capsys, monkeypatch):
   assert "--eval runs in one process, not under torchrun (WORLD_SIZE 2)" in capsys.readouterr().err
 
 
-def test_a_short_last_log_window_averages_its_own_epochs(tmp_path, capsys):
-  """With --log-every 3 over 4 epochs, the last line covers epoch 4 alone: its losses equal those of epoch 4 logged
-  every epoch (the same seeded run)."""
+def test_a_log_window_averages_its_own_epochs(tmp_path, capsys):
+  """Over 4 epochs, a --log-every 2 line shows the mean losses of its 2 epochs (those of the same seeded run logged
+  every epoch); with --log-every 3 the last line covers epoch 4 alone."""
 
-  def last_line(log_every: int) -> str:
+  def lines(log_every: int) -> list[str]:
     run = tmp_path / str(log_every)
     main(ARGS + ["--interactions", "240", "--log-every", str(log_every), "--eval-every", "0", "--run-dir", str(run)])
-    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("epoch")]
-    return lines[-1].split("| policy")[1]
+    return [line for line in capsys.readouterr().out.splitlines() if line.startswith("epoch")]
 
-  assert last_line(1) == last_line(3)
+  def loss(line: str, name: str) -> float:
+    return float(re.search(rf"\| {name} ([+-]?[0-9.]+)", line).group(1))
+
+  every, pairs, threes = lines(1), lines(2), lines(3)
+  assert every[-1].split("| policy")[1] == threes[-1].split("| policy")[1]
+  assert pairs[0].startswith("epoch     2")
+  for name in ("policy", "value"):
+    mean = (loss(every[0], name) + loss(every[1], name)) / 2
+    assert loss(pairs[0], name) == pytest.approx(mean, abs=1.01e-4), name  # each printed to 4 decimals
+  assert loss(every[1], "value") > 2e-4  # the epoch-2 value loss is not lost in the rounding
+
+
+def test_tensorboard_scalars_are_the_log_lines_values(tmp_path, capsys, monkeypatch):
+  """Episodes truncated after 3 control steps finish within each epoch: the last log line's mean return and limb
+  count are the TensorBoard episode/return and design/limbs of its step."""
+  short = dataclasses.replace(train.get_task("cheetah"), max_control_steps=3)
+  monkeypatch.setattr(train, "get_task", lambda name: short)
+  main(ARGS + ["--interactions", "120", "--eval-every", "0", "--run-dir", str(tmp_path)])
+  line = [line for line in capsys.readouterr().out.splitlines() if line.startswith("epoch")][-1]
+  events = EventAccumulator(str(tmp_path))
+  events.Reload()
+  for tag, field in (("episode/return", "return"), ("design/limbs", "limbs")):
+    scalar = events.Scalars(tag)[-1]
+    assert scalar.step == 120
+    shown = float(re.search(rf"\| {field} +([-0-9.]+) ", line).group(1))
+    assert scalar.value == pytest.approx(shown, abs=0.0051), tag  # printed to 2 decimals
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
@@ -206,3 +232,25 @@ def test_checkpoint_restores_the_design_buffer_slots(tmp_path, monkeypatch):
     assert torch.equal(getattr(resumed.ppo.design, k), getattr(before, k)), k
   for k, v in before.data.items():
     assert torch.equal(resumed.ppo.design.data[k], v), k
+
+
+def test_evaluation_is_deterministic_and_exports_the_best_designs(tmp_path, monkeypatch):
+  """Two evaluations of the same networks give the same returns (the policy's mean actions), and `best` holds the
+  `top` highest returns, highest first."""
+  short = dataclasses.replace(train.get_task("cheetah"), max_control_steps=3)
+  monkeypatch.setattr(train, "get_task", lambda name: short)
+  cfg = TrainConfig(
+    algo="bodygen",
+    task="cheetah",
+    num_worlds=2,
+    ppo=PPOConfig(batch=40, minibatch=32, passes=1),
+    seed=3,
+    device="cpu",
+    run_dir=str(tmp_path),
+  )
+  trainer = Trainer(cfg)
+  first, second = trainer.evaluate(4, top=2), trainer.evaluate(4, top=2)
+  assert first["returns"] == second["returns"]
+  assert len(set(first["returns"])) == 4  # distinct returns: the order below is a real check
+  assert [r for r, _ in first["best"]] == sorted(first["returns"], reverse=True)[:2]
+  assert all(xml.startswith("<mujoco") for _, xml in first["best"])
