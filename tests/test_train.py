@@ -42,6 +42,27 @@ def params(path):
   )
 
 
+@pytest.fixture
+def short_cheetah(monkeypatch):
+  """`train.get_task("cheetah")` with episodes truncated after 3 control steps (9 steps with the design stage)."""
+  short = dataclasses.replace(train.get_task("cheetah"), max_control_steps=3)
+  monkeypatch.setattr(train, "get_task", lambda name: short)
+
+
+def small_trainer(run_dir, num_worlds: int) -> Trainer:
+  """A BodyGen trainer on the CPU with a 40-transition batch (seed 3)."""
+  cfg = TrainConfig(
+    algo="bodygen",
+    task="cheetah",
+    num_worlds=num_worlds,
+    ppo=PPOConfig(batch=40, minibatch=32, passes=1),
+    seed=3,
+    device="cpu",
+    run_dir=str(run_dir),
+  )
+  return Trainer(cfg)
+
+
 def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
   straight, split = tmp_path / "straight", tmp_path / "split"
   main(ARGS + ["--interactions", "240", "--run-dir", str(straight)])
@@ -124,11 +145,9 @@ def test_a_log_window_averages_its_own_epochs(tmp_path, capsys):
   assert loss(every[1], "value") > 2e-4  # the epoch-2 value loss is not lost in the rounding
 
 
-def test_tensorboard_scalars_are_the_log_lines_values(tmp_path, capsys, monkeypatch):
+def test_tensorboard_scalars_are_the_log_lines_values(tmp_path, capsys, short_cheetah):
   """Episodes truncated after 3 control steps finish within each epoch: the last log line's mean return and limb
   count are the TensorBoard episode/return and design/limbs of its step."""
-  short = dataclasses.replace(train.get_task("cheetah"), max_control_steps=3)
-  monkeypatch.setattr(train, "get_task", lambda name: short)
   main(ARGS + ["--interactions", "120", "--eval-every", "0", "--run-dir", str(tmp_path)])
   line = [line for line in capsys.readouterr().out.splitlines() if line.startswith("epoch")][-1]
   events = EventAccumulator(str(tmp_path))
@@ -206,27 +225,16 @@ def test_paper_variant_trains_the_papers_task(tmp_path):
   assert paper.spec is paper.env.spec
 
 
-def test_checkpoint_restores_the_design_buffer_slots(tmp_path, monkeypatch):
+def test_checkpoint_restores_the_design_buffer_slots(tmp_path, short_cheetah):
   """After a rollout in which every world finished an episode (truncated after 3 control steps) and started the next,
   the waiting design transitions (slots, filled, ready, targets) survive a `state_dict` / `load_state_dict` round
   trip into a fresh trainer: each world's next episode keeps writing its own slot."""
-  short = dataclasses.replace(train.get_task("cheetah"), max_control_steps=3)
-  monkeypatch.setattr(train, "get_task", lambda name: short)
-  cfg = TrainConfig(
-    algo="bodygen",
-    task="cheetah",
-    num_worlds=4,
-    ppo=PPOConfig(batch=40, minibatch=32, passes=1),
-    seed=3,
-    device="cpu",
-    run_dir=str(tmp_path),
-  )
-  trainer = Trainer(cfg)
+  trainer = small_trainer(tmp_path, 4)
   trainer.env.reset()
   trainer.ppo.collect()  # 10 steps: a 9-step episode per world, then the next one's first design step
   before = trainer.ppo.design
   assert (before.slot > 0).all() and before.ready.any() and before.filled.any()
-  resumed = Trainer(cfg)
+  resumed = small_trainer(tmp_path, 4)
   resumed.load_state_dict(trainer.state_dict())
   for k in ("slot", "filled", "ready", "target"):
     assert torch.equal(getattr(resumed.ppo.design, k), getattr(before, k)), k
@@ -234,21 +242,10 @@ def test_checkpoint_restores_the_design_buffer_slots(tmp_path, monkeypatch):
     assert torch.equal(resumed.ppo.design.data[k], v), k
 
 
-def test_evaluation_is_deterministic_and_exports_the_best_designs(tmp_path, monkeypatch):
+def test_evaluation_is_deterministic_and_exports_the_best_designs(tmp_path, short_cheetah):
   """Two evaluations of the same networks give the same returns (the policy's mean actions), and `best` holds the
   `top` highest returns, highest first."""
-  short = dataclasses.replace(train.get_task("cheetah"), max_control_steps=3)
-  monkeypatch.setattr(train, "get_task", lambda name: short)
-  cfg = TrainConfig(
-    algo="bodygen",
-    task="cheetah",
-    num_worlds=2,
-    ppo=PPOConfig(batch=40, minibatch=32, passes=1),
-    seed=3,
-    device="cpu",
-    run_dir=str(tmp_path),
-  )
-  trainer = Trainer(cfg)
+  trainer = small_trainer(tmp_path, 2)
   first, second = trainer.evaluate(4, top=2), trainer.evaluate(4, top=2)
   assert first["returns"] == second["returns"]
   assert len(set(first["returns"])) == 4  # distinct returns: the order below is a real check
