@@ -239,7 +239,7 @@ class Trainer:
       self.env.reset()
     if lead:
       print(
-        f"[gecode_warp] {cfg.task}: {cfg.num_worlds} worlds x {distributed.world_size()} ranks on {self.env.device}, "
+        f"[gecode_warp] {cfg.task}: {cfg.num_worlds} worlds x {world} ranks on {self.env.device}, "
         f"horizon {self.ppo.horizon}, {epochs} epochs of {per_epoch} transitions -> {self.run_dir}",
         flush=True,
       )
@@ -278,12 +278,11 @@ class Trainer:
     ret, length, limbs = mean("return_sum"), mean("length_sum"), mean("limb_sum")
     overflows = int(values.pop("overflow_episodes"))
     non_finite = int(values.pop("non_finite_episodes"))
-    losses = values  # already means over the window's epochs
     print(
       f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s | episodes {int(episodes):6d}"
-      f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {losses['policy_loss']:+.4f}"
-      f" | value {losses['value_loss']:.4f}"
-      + (f" | hits {losses['hit_rate']:.2f} | genes {losses['alive']:.0f}" if "hit_rate" in losses else "")
+      f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {values['policy_loss']:+.4f}"
+      f" | value {values['value_loss']:.4f}"
+      + (f" | hits {values['hit_rate']:.2f} | genes {values['alive']:.0f}" if "hit_rate" in values else "")
       + (f" | {overflows} episodes overflowed the physics capacity" if overflows else "")
       + (f" | {non_finite} episodes ended on a non-finite state" if non_finite else ""),
       flush=True,
@@ -313,7 +312,7 @@ class Trainer:
       "episode/physics_overflows": overflows,
       "episode/non_finite": non_finite,
       "perf/steps_per_s": steps_per_s,
-      **{f"loss/{k}": v for k, v in losses.items()},
+      **{f"loss/{k}": v for k, v in values.items()},  # the losses, means over the window's epochs
     }.items():
       if math.isfinite(v):
         w.add_scalar(k, v, self.interactions)

@@ -313,7 +313,8 @@ class BodyGenPPO:
     if cfg.pack_rows:
       needed.append(self._row_capacity(batch, orders)[None])
     host = distributed.gather_cat(torch.cat(needed)[None]).cpu().tolist()  # the one host transfer: [ranks][3 or 4]
-    counts, rows = host[distributed.rank()][: len(_STAGES)], host[distributed.rank()][len(_STAGES) :]
+    mine = host[distributed.rank()]
+    counts, rows = mine[: len(_STAGES)], mine[len(_STAGES) :]
     if rows:
       self._set_capacity(rows[0])
     total = sum(counts)
