@@ -45,12 +45,13 @@ OBS_KEYS = ("limb_obs", "limb_valid", "limb_index", "limb_depth", "stage", "slot
 
 
 # ---------------------------------------------------------------------------------- actions
-def flat_to_env_actions(actions: torch.Tensor, num_limbs: int) -> EnvActions:
+def flat_to_env_actions(actions: torch.Tensor, num_limbs: int, num_worlds: int | None = None) -> EnvActions:
   """Split a flat action tensor into `EnvActions` (no host round-trip).
 
   Args:
     actions: [N, L * 7] float, per limb row [control, 5 attribute deltas, topology class as float].
     num_limbs: L.
+    num_worlds: N, checked when given.
 
   Returns:
     `EnvActions` with topology [N, L] int64 (round, clamp to [0, 2], NaN to 0), attributes [N, L, 5]
@@ -58,8 +59,11 @@ def flat_to_env_actions(actions: torch.Tensor, num_limbs: int) -> EnvActions:
   """
   if not isinstance(actions, torch.Tensor):
     raise TypeError(f"actions must be a torch.Tensor, got {type(actions).__name__}")
-  if actions.ndim != 2 or actions.shape[1] != num_limbs * ACTION_COLUMNS:
-    raise ValueError(f"actions must have shape [N, {num_limbs * ACTION_COLUMNS}], got {list(actions.shape)}")
+  columns = num_limbs * ACTION_COLUMNS
+  wrong_rows = num_worlds is not None and actions.ndim == 2 and actions.shape[0] != num_worlds
+  if actions.ndim != 2 or actions.shape[1] != columns or wrong_rows:
+    rows = "N" if num_worlds is None else num_worlds
+    raise ValueError(f"actions must have shape [{rows}, {columns}], got {list(actions.shape)}")
   a = actions.to(torch.float32).reshape(actions.shape[0], num_limbs, ACTION_COLUMNS)
   return EnvActions(
     topology=a[..., 6].nan_to_num(0.0).round().clamp(0, NUM_TOPOLOGY_CLASSES - 1).to(torch.int64),
@@ -159,7 +163,8 @@ class GymVectorEnv(gym.vector.VectorEnv):
 
     Args:
       actions: dict with exactly "topology" [N, L] integers in {0, 1, 2}, "attributes" [N, L, 5] and "control"
-        [N, L] finite reals (checked here, on the host; ValueError names what breaks the action space).
+        [N, L] finite reals (checked here, on the host; ValueError names what breaks these rules). Values outside
+        the Boxes are passed on as they are: the env clips control to [-1, 1] and takes any attribute delta.
 
     Returns:
       obs: dict of numpy arrays [N, ...]; rewards [N] float64; terminations [N] bool;
@@ -277,7 +282,7 @@ class RslRlVecEnv:
     Returns:
       obs [N, L * D] float32, rewards [N] float32, dones [N] int64, extras (see the class docstring).
     """
-    env_actions = flat_to_env_actions(actions, self.num_limbs)
+    env_actions = flat_to_env_actions(actions, self.num_limbs, self.num_envs)
     obs, reward, terminated, truncated, info = self.env.step(env_actions)
     self._pack(obs)
     self.episode_length_buf.copy_(self.env.episode_length)

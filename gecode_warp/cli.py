@@ -1,7 +1,7 @@
 """An argparse CLI generated from (nested) config dataclasses: one flag per field.
 
 A nested dataclass field `ppo` of `TrainConfig` gives flags `--ppo.clip` etc.; every flag's help
-text is the field's `help` metadata and its default.
+text is the field's `help` metadata and its default (unless the help words its default itself).
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ import typing
 from typing import Any, Literal
 
 
-def _base_type(tp):
-  """(python type for argparse, choices) of a field annotation."""
+def field_type(tp):
+  """(python type for argparse, choices or None) of a field annotation; `X | None` gives X's."""
   origin = typing.get_origin(tp)
   if origin in (typing.Union, types.UnionType):
     args = [a for a in typing.get_args(tp) if a is not type(None)]
-    return _base_type(args[0])
+    return field_type(args[0])
   if origin is Literal:
     choices = typing.get_args(tp)
     return type(choices[0]), choices
@@ -33,12 +33,14 @@ def _add_fields(parser: argparse.ArgumentParser, cls, prefix: str, defaults: boo
     if dataclasses.is_dataclass(tp):
       _add_fields(parser, tp, f"{prefix}{f.name}.", defaults)
       continue
-    base, choices = _base_type(tp)
+    base, choices = field_type(tp)
     default = f.default if f.default is not dataclasses.MISSING else None
     if not defaults:
       default = argparse.SUPPRESS
     flag = "--" + (prefix + f.name).replace("_", "-")
-    help_text = f"{f.metadata.get('help', '')} (default: {default})"
+    help_text = f.metadata.get("help", "")
+    if "(default:" not in help_text:  # a help text that words its default itself keeps it
+      help_text += f" (default: {default})"
     if base is bool:
       parser.add_argument(
         flag, dest=prefix + f.name, action=argparse.BooleanOptionalAction, default=default, help=help_text
@@ -58,21 +60,32 @@ def _build(cls, values: dict[str, Any], prefix: str):
   return cls(**kwargs)
 
 
-def parse_config(cls, argv: list[str] | None = None, description: str | None = None, finish=None):
+def parse_config(
+  cls,
+  argv: list[str] | None = None,
+  description: str | None = None,
+  finish=None,
+  check_flags=None,
+  prog: str | None = None,
+):
   """Parse `argv` into an instance of the dataclass `cls`; a value its config rejects (ValueError) is a usage error.
 
-  `finish(cfg, given)`, when passed, completes the parsed config (`given`: the set of dotted field names whose flags
-  appear in `argv`, e.g. {"task", "ppo.clip"}) and its result is returned; its ValueError or FileNotFoundError is a
-  usage error too.
+  `check_flags(values, given)`, when passed, runs before the config is built (`values`: the parsed flags by dotted
+  field name; `given`: the set of those whose flags appear in `argv`, e.g. {"task", "ppo.clip"}), so that a flag
+  the command does not take is reported rather than a value the config then rejects. `finish(cfg, given)`, when
+  passed, completes the parsed config and its result is returned. The ValueError or FileNotFoundError of either is a
+  usage error too. `prog` names the command in the usage line.
   """
-  parser = argparse.ArgumentParser(description=description or cls.__doc__)
+  parser = argparse.ArgumentParser(prog=prog, description=description or cls.__doc__)
   _add_fields(parser, cls, "")
   try:
-    cfg = _build(cls, vars(parser.parse_args(argv)), "")
-    if finish is None:
-      return cfg
+    values = vars(parser.parse_args(argv))
     flags = argparse.ArgumentParser(add_help=False)
     _add_fields(flags, cls, "", defaults=False)
-    return finish(cfg, set(vars(flags.parse_args(argv))))
+    given = set(vars(flags.parse_args(argv)))
+    if check_flags is not None:
+      check_flags(values, given)
+    cfg = _build(cls, values, "")
+    return cfg if finish is None else finish(cfg, given)
   except (ValueError, FileNotFoundError) as e:
     parser.error(str(e))

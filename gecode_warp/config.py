@@ -5,12 +5,16 @@ Defaults are BodyGen's recipe [12.1] and the paper's hyper-parameter table.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import numbers
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from .tasks import TASK_NAMES
+from .cli import field_type
+from .tasks import TASK_NAMES, get_task
 
 _Rule = tuple[Callable[[Any], bool], str]  # (test of a field's value, what the test asks for)
 _POSITIVE: _Rule = (lambda v: v > 0, "> 0")
@@ -40,12 +44,39 @@ def _optional(rule: _Rule) -> _Rule:
   return (lambda v: v is None or rule[0](v), f"None or {rule[1]}")
 
 
+_TYPES: dict[type, _Rule] = {
+  bool: (lambda v: isinstance(v, bool), "a bool"),
+  int: (lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool), "an integer"),
+  float: (lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool), "a real number"),
+  str: (lambda v: isinstance(v, str), "a string"),
+}
+
+
+def _type_rule(annotation) -> _Rule | None:
+  """The rule of a field's annotation: its base type, or its Literal's choices (None allowed where optional)."""
+  base, choices = field_type(annotation)
+  if choices is not None:
+    rule = (lambda v: v in choices, "one of " + ", ".join(map(str, choices)))
+  elif base in _TYPES:
+    rule = _TYPES[base]
+  else:
+    return None
+  return _optional(rule) if type(None) in typing.get_args(annotation) else rule
+
+
 def _check(cfg, **rules: _Rule) -> None:
-  """Raise ValueError naming the first field of `cfg` whose value breaks its rule (NaN and infinities break every
-  rule)."""
+  """Raise ValueError naming the first field of `cfg` whose value is not of its annotated type (or choices), then the
+  first whose value breaks its rule in `rules` (NaN and infinities break every rule)."""
+  hints = typing.get_type_hints(type(cfg))
+  typed = {f.name: _type_rule(hints[f.name]) for f in dataclasses.fields(cfg)}
+  _apply(cfg, {name: rule for name, rule in typed.items() if rule is not None}, finite=False)
+  _apply(cfg, rules, finite=True)
+
+
+def _apply(cfg, rules: dict[str, _Rule], finite: bool) -> None:
   for name, (test, wording) in rules.items():
     value = getattr(cfg, name)
-    if not test(value) or (isinstance(value, float) and not math.isfinite(value)):
+    if not test(value) or (finite and isinstance(value, float) and not math.isfinite(value)):
       raise ValueError(f"{type(cfg).__name__}.{name} must be {wording}, got {value!r}")
 
 
@@ -195,3 +226,5 @@ class TrainConfig:
       eval_episodes=_COUNT,
       eval_every=_NON_NEGATIVE,
     )
+    if self.step_graph and get_task(self.task).lift_step is not None:
+      raise ValueError(f"TrainConfig.step_graph is not available for {self.task}: its reset lift syncs with the host")

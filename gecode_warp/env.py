@@ -73,8 +73,11 @@ _EAGER_STEPS = 2
 
 
 def _integer(name: str, value) -> int:
-  """`value` as a Python int (ints, numpy integers, 0-dim integer tensors); TypeError names anything else."""
+  """`value` as a Python int (ints, numpy integers, 0-dim integer tensors); TypeError names anything else (bools
+  too)."""
   try:
+    if isinstance(value, bool | np.bool_):
+      raise TypeError
     return operator.index(value)
   except TypeError:
     raise TypeError(f"{name} must be an integer, got {value!r}") from None
@@ -643,6 +646,8 @@ class CoDesignEnv:
     )
 
   def _check_actions(self, actions: EnvActions) -> None:
+    if not isinstance(actions, EnvActions):
+      raise TypeError(f"actions must be an EnvActions, got {type(actions).__name__}")
     n, L = self.num_worlds, self.num_limbs
     for name, shape in (("topology", (n, L)), ("attributes", (n, L, 5)), ("control", (n, L))):
       t = getattr(actions, name)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import warp as wp
 
 from .cli import parse_config
 from .config import _COUNT, _TASK, _check, _help
@@ -53,15 +54,24 @@ def _write_json(path: Path, value: dict) -> None:
   os.replace(tmp, path)
 
 
+def _finish(run: RAERunConfig, given: set[str]) -> tuple[RAERunConfig, torch.device, Path]:
+  """The run, its device and its output directory, created before training (a bad --out would otherwise fail only
+  once the training is done)."""
+  device = simulation_device(run.device or default_device())
+  out = Path(run.out or f"runs/rae/{run.task}")
+  try:
+    out.mkdir(parents=True, exist_ok=True)
+  except OSError as e:
+    raise ValueError(f"--out {out} cannot be made a directory ({type(e).__name__}: {e})") from e
+  return run, device, out
+
+
 def main(argv: list[str] | None = None) -> dict:
   """Run the CLI on `argv`; returns the metrics written to `metrics.json`."""
-  run, device = parse_config(
-    RAERunConfig,
-    argv,
-    description=__doc__,
-    finish=lambda run, _: (run, simulation_device(run.device or default_device())),
+  wp.config.log_level = wp.LOG_WARNING  # no per-module load lines of Warp's compiler
+  run, device, out = parse_config(
+    RAERunConfig, argv, description=__doc__, finish=_finish, prog="python -m gecode_warp.rae"
   )
-  out = Path(run.out or f"runs/rae/{run.task}")
   cfg = RAEConfig(**{f.name: getattr(run, f.name) for f in dataclasses.fields(RAEConfig)})
   torch.manual_seed(run.seed)
   generator = torch.Generator(device=device).manual_seed(run.seed)
@@ -71,7 +81,6 @@ def main(argv: list[str] | None = None) -> dict:
   train_seconds = time.perf_counter() - t0
   held_out = MorphologyDataset(space, run.eval_size, generator)
   evaluation = evaluate_rae(model, held_out, cfg, generator, pairs=run.spearman_pairs)
-  out.mkdir(parents=True, exist_ok=True)
   save_encoder(out / ENCODER, model, cfg, space.spec.name)
   final = {k: v for k, v in history[-1].items() if k not in ("epoch", "seconds")}
   metrics = {

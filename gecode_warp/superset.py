@@ -146,8 +146,11 @@ class SupersetModel:
     self.actuator_of_slot = torch.tensor(
       [-1] + [mjm.actuator(f"{n}_joint").id for n in tree.names[1:]], device=space.device
     )
-    nconmax = nconmax or tree.num_slots + 16
-    njmax = njmax or 8 * tree.num_slots + mjm.nv
+    for name, value in (("nconmax", nconmax), ("njmax", njmax)):
+      if value is not None and value < 1:
+        raise ValueError(f"{name} must be None (the default) or >= 1, got {value}")
+    nconmax = tree.num_slots + 16 if nconmax is None else nconmax
+    njmax = 8 * tree.num_slots + mjm.nv if njmax is None else njmax
     batch = dict.fromkeys(DESIGN_FIELDS + DERIVED_FIELDS, num_worlds)
     with wp.ScopedDevice(self.wp_device):
       self.model = mjw.put_model(mjm, batch_sizes=batch)

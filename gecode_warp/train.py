@@ -27,7 +27,7 @@ from .devices import default_device, simulation_device
 from .env import CoDesignEnv
 from .export import export_mjcf
 from .morphogene.genes import MorphogeneConfig
-from .morphogene.rae import load_encoder
+from .morphogene.rae import load_encoder, read_encoder
 from .ppo.bodygen import BodyGenPPO
 from .ppo.gecode import GeCodePPO
 from .tasks import get_task, paper_variant
@@ -40,7 +40,8 @@ EVAL_FLAGS = ("eval_episodes", "gecode.encoder")
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
-  """Fill the defaults: CUDA if available, else CPU with a small world count; GeCode's encoder path (checked)."""
+  """Fill the defaults: CUDA if available, else CPU with a small world count; GeCode's encoder path (checked: a
+  readable encoder of the task)."""
   device = cfg.device or default_device()
   simulation_device(device)  # ValueError names a device the env cannot run on
   worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if device.startswith("cuda") else 16)
@@ -53,6 +54,9 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         f"`python -m gecode_warp.rae --task {cfg.task}` (writes runs/rae/{cfg.task}/encoder.pt), pass "
         "--gecode.encoder PATH, or train BodyGen with --algo bodygen"
       )
+    trained_on = read_encoder(encoder)["task"]
+    if trained_on != cfg.task:
+      raise ValueError(f"the encoder {encoder} was trained on {trained_on!r}, this run trains {cfg.task!r}")
     gecode = dataclasses.replace(gecode, encoder=encoder)
   return dataclasses.replace(cfg, device=device, num_worlds=worlds, gecode=gecode)
 
@@ -249,7 +253,7 @@ class Trainer:
     while self.epoch < epochs:
       stats = self.ppo.collect()
       losses = self.ppo.update(self.ppo.build_batch())
-      losses.update(self.ppo.end_epoch())
+      losses.update({f"gecode/{k}": v for k, v in self.ppo.end_epoch().items()})  # the Morphogene pool's
       self.epoch += 1
       self.interactions += per_epoch
       steps_since += per_epoch
@@ -257,18 +261,21 @@ class Trainer:
       add_pending(pending, {**stats, **losses})
       if self.epoch % cfg.log_every == 0 or self.epoch == epochs:
         values = pending_totals(pending)
-        # losses: mean over ranks and over the window's epochs (fewer than log_every at the end or after a resume)
+        # losses and pool statistics: means over ranks and the window's epochs (fewer than log_every at the end or
+        # after a resume)
         values = {k: v if k in stats else v / (world * epochs_since) for k, v in values.items()}
         elapsed = time.perf_counter() - t_log
         if lead:
           self._log(values, steps_since / max(elapsed, 1e-9))
         pending, steps_since, epochs_since, t_log = {}, 0, 0, time.perf_counter()
+      t_aside = time.perf_counter()  # evaluations and checkpoints are left out of the logged steps/s
       if lead and cfg.eval_every and self.epoch % cfg.eval_every == 0:
         result = self.evaluate(cfg.eval_episodes, top=0)
         print(f"eval  {self.epoch:5d} | deterministic return {result['mean_return']:9.2f}", flush=True)
         self._writer.add_scalar("eval/return", result["mean_return"], self.interactions)
       if self.epoch % cfg.checkpoint_every == 0 or self.epoch == epochs:
         self.save()
+      t_log += time.perf_counter() - t_aside
     if lead:
       self._writer.close()
 
@@ -282,7 +289,11 @@ class Trainer:
       f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s | episodes {int(episodes):6d}"
       f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {values['policy_loss']:+.4f}"
       f" | value {values['value_loss']:.4f}"
-      + (f" | hits {values['hit_rate']:.2f} | genes {values['alive']:.0f}" if "hit_rate" in values else "")
+      + (
+        f" | hits {values['gecode/hit_rate']:.2f} | genes {values['gecode/alive']:.0f}"
+        if "gecode/alive" in values
+        else ""
+      )
       + (f" | {overflows} episodes overflowed the physics capacity" if overflows else "")
       + (f" | {non_finite} episodes ended on a non-finite state" if non_finite else ""),
       flush=True,
@@ -312,7 +323,7 @@ class Trainer:
       "episode/physics_overflows": overflows,
       "episode/non_finite": non_finite,
       "perf/steps_per_s": steps_per_s,
-      **{f"loss/{k}": v for k, v in values.items()},  # the losses, means over the window's epochs
+      **{k if k.startswith("gecode/") else f"loss/{k}": v for k, v in values.items()},  # window means
     }.items():
       if math.isfinite(v):
         w.add_scalar(k, v, self.interactions)
@@ -372,19 +383,57 @@ def _flags(names) -> str:
   return ", ".join("--" + n.replace("_", "-") for n in sorted(names))
 
 
+CHECKPOINT_KEYS = (
+  "config",
+  "epoch",
+  "interactions",
+  "policy",
+  "critic",
+  "obs_norm",
+  "policy_opt",
+  "value_opt",
+  "ranks",
+)
+"""Entries every checkpoint `Trainer.state_dict` writes holds (besides the normalisers and GeCode's pool)."""
+
+
 def _load_checkpoint(path: Path) -> dict:
+  """The checkpoint at `path`; FileNotFoundError if there is none, ValueError naming the path if it is not one."""
   if not path.is_file():
     raise FileNotFoundError(f"no checkpoint at {path}")
-  return torch.load(path, map_location="cpu", weights_only=False)
+  try:
+    state = torch.load(path, map_location="cpu", weights_only=False)
+  except Exception as e:  # truncated files, other formats: torch raises RuntimeError, UnpicklingError, EOFError...
+    raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from e
+  missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
+  if missing:
+    raise ValueError(f"{path} is not a gecode_warp training checkpoint: it lacks {', '.join(missing)}")
+  return state
+
+
+def _check_flags(values: dict, given: set[str]) -> None:
+  """Reject flags the command does not take, before the config is built from the others' defaults: with --resume or
+  --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, --device), with --algo bodygen the --gecode.* flags."""
+  for mode, free in (("resume", RESUME_FLAGS), ("eval", EVAL_FLAGS)):
+    fixed = given - set(free) - {"resume", "eval", "device"}
+    if values[mode] is not None and fixed:
+      raise ValueError(
+        f"--{mode} runs the checkpoint's saved config: with it only {_flags({*free, 'device'})} may be given, not "
+        f"{_flags(fixed)}"
+      )
+  ignored = {name for name in given if name.startswith("gecode.")}
+  if values["algo"] == "bodygen" and ignored:
+    raise ValueError(f"--algo bodygen has no Morphogenes: {_flags(ignored)} would be ignored")
 
 
 def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None]:
   """The run's resolved config and the checkpoint it resumes or evaluates (None for a new run).
 
-  A resumed run keeps its saved config but for `RESUME_FLAGS` and --device given with --resume, and writes to the
-  directory it was resumed from; an evaluation uses the saved config but for `EVAL_FLAGS`, with --eval-episodes
-  worlds, on --device (default: cuda if available). Any other flag given with --resume or --eval is an error, not
-  silently ignored. An evaluation runs in one process (under torchrun every rank would evaluate and export).
+  A new run needs a run directory without a checkpoint. A resumed run keeps its saved config but for `RESUME_FLAGS`
+  and --device given with --resume (its --interactions must exceed those done), and writes to the directory it was
+  resumed from; an evaluation uses the saved config but for `EVAL_FLAGS`, with --eval-episodes worlds, on --device
+  (default: cuda if available). An evaluation runs in one process (under torchrun every rank would evaluate and
+  export).
   """
   if cfg.eval and int(os.environ.get("WORLD_SIZE", "1")) > 1:
     raise ValueError(f"--eval runs in one process, not under torchrun (WORLD_SIZE {os.environ['WORLD_SIZE']})")
@@ -401,20 +450,27 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
     changes = {"eval": cfg.eval, "eval_episodes": cfg.eval_episodes, "num_worlds": cfg.eval_episodes, "resume": None}
     changes["device"] = cfg.device
   else:
+    existing = Path(cfg.run_dir) / CHECKPOINT
+    if existing.exists():
+      raise ValueError(
+        f"{cfg.run_dir} already holds a run ({existing}): continue it with --resume {cfg.run_dir}, or give another "
+        "--run-dir"
+      )
     return resolve(cfg), None
-  fixed = given - free - {"resume", "eval", "device"}
-  if fixed:
-    mode = "--resume" if cfg.resume else "--eval"
+  resolved = resolve(_with_fields(_saved_config(state, **changes), cfg, free & given))
+  if cfg.resume and resolved.interactions <= state["interactions"]:
     raise ValueError(
-      f"{mode} runs the checkpoint's saved config: with it only {_flags(free | {'device'})} may be given, not "
-      f"{_flags(fixed)}"
+      f"the run in {cfg.resume} has done {state['interactions']:,d} of its {resolved.interactions:,d} interactions:"
+      f" pass --interactions above {state['interactions']} to train on"
     )
-  return resolve(_with_fields(_saved_config(state, **changes), cfg, free & given)), state
+  return resolved, state
 
 
 def main(argv: list[str] | None = None) -> None:
   wp.config.log_level = wp.LOG_WARNING  # no per-module load lines of Warp's compiler
-  cfg, state = parse_config(TrainConfig, argv, description=__doc__, finish=_finish)
+  cfg, state = parse_config(
+    TrainConfig, argv, description=__doc__, finish=_finish, check_flags=_check_flags, prog="python -m gecode_warp.train"
+  )
   trainer = Trainer(cfg)
   if cfg.eval:
     trainer.load_weights(state)

@@ -186,8 +186,10 @@ def test_flat_action_layout():
   back = env_actions_to_flat(actions)
   torch.testing.assert_close(back.view(N, L, 7)[..., :6], per_limb[..., :6])
   assert back.view(N, L, 7)[..., 6].tolist() == [[0.0, 1.0, 1.0], [2.0, 2.0, 0.0]]
-  with pytest.raises(ValueError, match="shape"):
+  with pytest.raises(ValueError, match=r"actions must have shape \[N, 21\], got \[2, 22\]"):
     flat_to_env_actions(torch.zeros(N, L * 7 + 1), L)
+  with pytest.raises(ValueError, match=r"actions must have shape \[3, 21\], got \[2, 21\]"):
+    flat_to_env_actions(flat, L, num_worlds=3)
   flat.view(N, L, 7)[0, 0, 6] = float("nan")
   assert flat_to_env_actions(flat, L).topology[0, 0].item() == 0  # NaN is a no-op
   with pytest.raises(TypeError, match="actions must be a torch.Tensor, got ndarray"):

@@ -1,6 +1,7 @@
 """The dataclass-generated CLI."""
 
 import dataclasses
+import re
 
 import pytest
 
@@ -31,10 +32,12 @@ def test_bad_values_are_rejected(capsys):
 def test_help_lists_every_field(capsys):
   with pytest.raises(SystemExit):
     parse_config(TrainConfig, ["--help"])
-  out = capsys.readouterr().out
+  out = " ".join(capsys.readouterr().out.split())  # argparse wraps the help texts
   for flag in ("--task", "--num-worlds", "--ppo.gamma", "--ppo.minibatch", "--resume", "--eval"):
     assert flag in out
   assert "discount of the control-stage GAE (default: 0.995)" in out
+  # a help text that words its default keeps it alone
+  assert "(default: 4096 on CUDA, 16 on CPU)" in out and "16 on CPU) (default" not in out
 
 
 @pytest.mark.parametrize(
@@ -61,6 +64,23 @@ def test_out_of_range_values_are_usage_errors(capsys, argv, message):
   assert message in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+  ("fields", "message"),
+  [
+    ({"algo": "ppo"}, "TrainConfig.algo must be one of bodygen, gecode, got 'ppo'"),
+    ({"matmul": "medium"}, "TrainConfig.matmul must be one of highest, high, got 'medium'"),
+    ({"num_worlds": True}, "TrainConfig.num_worlds must be None or an integer, got True"),
+    ({"seed": 1.5}, "TrainConfig.seed must be an integer, got 1.5"),
+    ({"step_graph": 1}, "TrainConfig.step_graph must be a bool, got 1"),
+    ({"run_dir": None}, "TrainConfig.run_dir must be a string, got None"),
+    ({"step_graph": True, "task": "terraincrosser"}, "TrainConfig.step_graph is not available for terraincrosser"),
+  ],
+)
+def test_train_config_checks_types_and_choices_when_built_in_code(fields, message):
+  with pytest.raises(ValueError, match=re.escape(message)):
+    TrainConfig(**fields)
+
+
 def test_configs_reject_bad_values_when_built_in_code():
   with pytest.raises(ValueError, match=r"PPOConfig.passes must be >= 1, got 0"):
     PPOConfig(passes=0)
@@ -68,6 +88,10 @@ def test_configs_reject_bad_values_when_built_in_code():
     dataclasses.replace(GeCodeConfig(), num_genes=0)
   with pytest.raises(ValueError, match=r"MorphogeneConfig.eta must be in \(0, 1\], got 2"):
     MorphogeneConfig(eta=2)
+  with pytest.raises(ValueError, match=r"PPOConfig.passes must be an integer, got 2.5"):
+    PPOConfig(passes=2.5)
+  with pytest.raises(ValueError, match=r"GeCodeConfig.gene2body must be a bool, got 'no'"):
+    GeCodeConfig(gene2body="no")
   with pytest.raises(ValueError, match=r"RAEConfig.token_dim must be a positive multiple of heads \(3\), got 128"):
     RAEConfig(heads=3)
   with pytest.raises(ValueError, match=r"RAERunConfig.eval_size must be >= 2"):

@@ -295,6 +295,8 @@ def test_bad_actions_raise():
     env.step(zeros(env, topology=torch.zeros(2, 14)))
   with pytest.raises(TypeError):
     env.step(EnvActions(topology=np.zeros((2, 14)), attributes=torch.zeros(2, 14, 5), control=torch.zeros(2, 14)))
+  with pytest.raises(TypeError, match="actions must be an EnvActions, got dict"):
+    env.step({"topology": torch.zeros(2, 14, dtype=torch.int64)})
   with pytest.raises(ValueError, match="actions.topology must be an integer tensor, got torch.bool"):
     env.step(zeros(env, topology=torch.zeros(2, 14, dtype=torch.bool)))
   with pytest.raises(ValueError, match="actions.control must be a real floating tensor, got torch.int64"):
@@ -306,6 +308,8 @@ def test_bad_actions_raise():
 def test_bad_constructor_arguments_raise():
   with pytest.raises(TypeError, match="num_worlds must be an integer, got 2.5"):
     CoDesignEnv("cheetah", 2.5)
+  with pytest.raises(TypeError, match="num_worlds must be an integer, got True"):
+    CoDesignEnv("cheetah", True)
   with pytest.raises(TypeError, match="seed must be an integer, got '3'"):
     CoDesignEnv("cheetah", 2, seed="3")
   with pytest.raises(TypeError, match="task must be a task name or a TaskSpec, got NoneType"):

@@ -6,6 +6,7 @@ import shutil
 
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from test_host_sync import HostSyncGuard
 
 from gecode_warp.cli import parse_config
@@ -81,6 +82,13 @@ def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
   assert records[0]["genes"] != records[-1]["genes"]  # the anchors moved
   diag = records[-1]["adaconcat"]
   assert set(diag) == {"d_limb", "d_mod", "r_between"} and 0.0 <= diag["r_between"] <= 1.0
+  events = EventAccumulator(str(straight))
+  events.Reload()
+  pool_tags = {"gecode/hit_rate", "gecode/alive", "gecode/p_max", "gecode/judged", "gecode/eliminated"}
+  tags = set(events.Tags()["scalars"])
+  assert pool_tags <= tags and not {t.replace("gecode/", "loss/") for t in pool_tags} & tags
+  alive = [e.value for e in events.Scalars("gecode/alive")]
+  assert alive == [float(sum(r["alive"])) for r in records]  # the pool's survivors at each log line
   final = torch.load(straight / CHECKPOINT, weights_only=False)
   train_main(args(encoder, split, 180))
   train_main(["--resume", str(split), "--interactions", "360"])  # the same run, extended

@@ -252,6 +252,17 @@ def test_cli_end_to_end(tmp_path, capsys):
   assert encoder.task == "glider-regular" and not encoder.config.use_tree_loss
 
 
+def test_cli_checks_its_output_directory_before_training(tmp_path, capsys):
+  taken = tmp_path / "a_file"
+  taken.write_text("")
+  with pytest.raises(SystemExit) as exit_info:
+    rae_cli.main(["--task", "cheetah", "--device", "cpu", "--out", str(taken)])
+  assert exit_info.value.code == 2
+  captured = capsys.readouterr()
+  assert f"--out {taken} cannot be made a directory (FileExistsError" in captured.err
+  assert captured.out == ""  # no training epoch ran
+
+
 def test_cli_rejects_a_device_warp_cannot_run_on(capsys):
   with pytest.raises(SystemExit) as exit_info:
     rae_cli.main(["--task", "cheetah", "--device", "meta"])

@@ -132,6 +132,10 @@ def test_writer_rejects_bad_input():
     sm.write_attributes(state.slot_active[:, :5], attrs, torch.tensor([0, 1]))
   with pytest.raises(ValueError, match="num_worlds must be >= 1, got 0"):
     SupersetModel(space, 0)
+  with pytest.raises(ValueError, match=r"nconmax must be None \(the default\) or >= 1, got 0"):
+    SupersetModel(space, 2, nconmax=0)
+  with pytest.raises(ValueError, match=r"njmax must be None \(the default\) or >= 1, got -1"):
+    SupersetModel(space, 2, njmax=-1)
 
 
 def run_superset(space, state, steps, controls, *, inflate_absent=None, filter_on=True):

@@ -14,6 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from gecode_warp import train
 from gecode_warp.config import PPOConfig, TrainConfig
+from gecode_warp.ppo.bodygen import BodyGenPPO
 from gecode_warp.train import CHECKPOINT, Trainer, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,17 +104,28 @@ def test_physics_overflows_are_logged(tmp_path, capsys):
 @pytest.mark.parametrize(
   ("argv", "message"),
   [
-    (["--device", "foo"], "device must be cpu or cuda[:index] (the devices Warp simulates on), got 'foo'"),
-    (["--device", "meta"], "got 'meta'"),
+    (ARGS + ["--device", "foo"], "device must be cpu or cuda[:index] (the devices Warp simulates on), got 'foo'"),
+    (ARGS + ["--device", "meta"], "got 'meta'"),
+    (  # --interactions: a run the check let through would end after one epoch
+      ARGS + ["--gecode.num-genes", "3", "--interactions", "60"],
+      "--algo bodygen has no Morphogenes: --gecode.num-genes would be ignored",
+    ),
     (["--resume", "nowhere"], "no checkpoint at nowhere/checkpoint.pt"),
     (["--eval", "nowhere.pt", "--resume", "nowhere"], "--resume nowhere and --eval nowhere.pt exclude each other"),
   ],
 )
-def test_bad_runs_are_usage_errors(capsys, argv, message):
+def test_bad_runs_are_usage_errors(capsys, argv, message, tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)  # where a run the checks let through would write
   with pytest.raises(SystemExit) as exit_info:
-    main(ARGS + argv)
+    main(argv)
   assert exit_info.value.code == 2
   assert message in capsys.readouterr().err
+
+
+def test_usage_names_the_command(capsys):
+  with pytest.raises(SystemExit):
+    main(["--help"])
+  assert capsys.readouterr().out.startswith("usage: python -m gecode_warp.train [-h]")
 
 
 def test_eval_under_torchrun_is_a_usage_error(capsys, monkeypatch):
@@ -180,10 +192,63 @@ def test_resume_and_eval_refuse_flags_they_would_ignore(tmp_path, capsys):
       ["--eval", str(run / CHECKPOINT), "--seed", "4"],
       "only --device, --eval-episodes, --gecode.encoder may be given, not --seed",
     ),
+    # reported as a flag --resume does not take, not as the default minibatch (2048) the batch would then break
+    (["--resume", str(run), "--ppo.batch", "500"], f"only {free} may be given, not --ppo.batch"),
   ]:
     with pytest.raises(SystemExit) as exit_info:
       main(argv)
     assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_finished_runs_and_foreign_files_are_usage_errors(tmp_path, capsys):
+  """A run directory is not overwritten, a finished run is not resumed without more interactions, and files that are
+  not checkpoints or encoders are named."""
+  run = tmp_path / "run"
+  main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "0"])
+  before = (run / CHECKPOINT).read_bytes()
+  other = tmp_path / "other.pt"
+  torch.save({"weights": torch.zeros(2)}, other)
+  crawler_encoder = tmp_path / "crawler_encoder.pt"
+  torch.save({"task": "crawler", "num_slots": 29, "config": {}, "encoder": {}}, crawler_encoder)
+  # --interactions: a run the checks let through would end after one epoch
+  new_run = ["--task", "cheetah", "--interactions", "60", "--run-dir", str(tmp_path / "new"), "--gecode.encoder"]
+  for argv, message in [
+    (
+      ARGS + ["--interactions", "60", "--run-dir", str(run)],
+      f"{run} already holds a run ({run / CHECKPOINT}): continue it with --resume",
+    ),
+    (["--resume", str(run)], f"the run in {run} has done 60 of its 60 interactions: pass --interactions above 60"),
+    (["--eval", str(run / "config.json")], f"{run / 'config.json'} is not a readable checkpoint"),
+    (["--eval", str(other)], f"{other} is not a gecode_warp training checkpoint: it lacks config, epoch, interactions"),
+    (new_run + [str(run / CHECKPOINT)], f"{run / CHECKPOINT} is not an RAE encoder file"),
+    (new_run + [str(crawler_encoder)], f"the encoder {crawler_encoder} was trained on 'crawler', this run trains"),
+  ]:
+    with pytest.raises(SystemExit) as exit_info:
+      main(argv)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+  assert (run / CHECKPOINT).read_bytes() == before
+
+
+def test_logged_rate_leaves_out_evaluations_and_checkpoints(tmp_path, capsys, monkeypatch):
+  """On a clock that advances 1 s per rollout and 1000 s per evaluation or checkpoint, every epoch logs its 60
+  transitions per second."""
+  clock = [0.0]
+  monkeypatch.setattr(train.time, "perf_counter", lambda: clock[0])
+
+  def advancing(method, seconds):
+    def run(*args, **kwargs):
+      clock[0] += seconds
+      return method(*args, **kwargs)
+
+    return run
+
+  monkeypatch.setattr(BodyGenPPO, "collect", advancing(BodyGenPPO.collect, 1.0))
+  monkeypatch.setattr(Trainer, "evaluate", advancing(Trainer.evaluate, 1000.0))
+  monkeypatch.setattr(Trainer, "save", advancing(Trainer.save, 1000.0))
+  flags = ["--interactions", "180", "--eval-every", "2", "--eval-episodes", "1", "--checkpoint-every", "1"]
+  main(ARGS + flags + ["--run-dir", str(tmp_path)])
+  rates = re.findall(r"\|\s+(\d+) steps/s", capsys.readouterr().out)
+  assert rates == ["60", "60", "60"]
 
 
 def test_deterministic_evaluation_exports_designs(tmp_path, capsys):

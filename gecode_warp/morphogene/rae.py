@@ -448,9 +448,30 @@ def save_encoder(path: str | Path, model: RAE, cfg: RAEConfig, task: str) -> Pat
   return path
 
 
+ENCODER_KEYS = ("task", "num_slots", "config", "encoder")
+"""Entries of the file `save_encoder` writes."""
+
+
+def read_encoder(path: str | Path) -> dict:
+  """The contents of an encoder file written by `save_encoder` (tensors on the CPU); FileNotFoundError if there is
+  no file, ValueError naming the path if it is not an encoder file."""
+  if not Path(path).is_file():
+    raise FileNotFoundError(f"no encoder file at {path}")
+  try:
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+  except Exception as e:  # truncated files, other formats: torch raises RuntimeError, UnpicklingError, EOFError...
+    raise ValueError(f"{path} is not a readable encoder file ({type(e).__name__}: {e})") from e
+  missing = [k for k in ENCODER_KEYS if not isinstance(payload, dict) or k not in payload]
+  if missing:
+    raise ValueError(
+      f"{path} is not an RAE encoder file (python -m gecode_warp.rae writes them): it lacks {', '.join(missing)}"
+    )
+  return payload
+
+
 def load_encoder(path: str | Path, device: torch.device | str = "cpu") -> MorphologyEncoder:
-  """The frozen encoder saved by `save_encoder`, on `device` in eval mode."""
-  payload = torch.load(path, map_location="cpu", weights_only=True)
+  """The frozen encoder saved by `save_encoder`, on `device` in eval mode (errors: `read_encoder`)."""
+  payload = read_encoder(path)
   encoder = MorphologyEncoder(payload["num_slots"], RAEConfig(**payload["config"]), payload["task"])
   encoder.encoder.load_state_dict(payload["encoder"])
   return encoder.to(device).eval().requires_grad_(False)
