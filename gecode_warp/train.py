@@ -31,6 +31,7 @@ from .morphogene.rae import load_encoder, read_encoder
 from .ppo.bodygen import BodyGenPPO
 from .ppo.gecode import GeCodePPO
 from .tasks import get_task, paper_variant
+from .torch_io import load_saved
 
 CHECKPOINT = "checkpoint.pt"
 RESUME_FLAGS = ("interactions", "log_every", "checkpoint_every", "eval_every", "eval_episodes", "gecode.encoder")
@@ -398,17 +399,8 @@ CHECKPOINT_KEYS = (
 
 
 def _load_checkpoint(path: Path) -> dict:
-  """The checkpoint at `path`; FileNotFoundError if there is none, ValueError naming the path if it is not one."""
-  if not path.is_file():
-    raise FileNotFoundError(f"no checkpoint at {path}")
-  try:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-  except Exception as e:  # truncated files, other formats: torch raises RuntimeError, UnpicklingError, EOFError...
-    raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__}: {e})") from e
-  missing = [k for k in CHECKPOINT_KEYS if not isinstance(state, dict) or k not in state]
-  if missing:
-    raise ValueError(f"{path} is not a gecode_warp training checkpoint: it lacks {', '.join(missing)}")
-  return state
+  """The checkpoint at `path` (errors: `load_saved`)."""
+  return load_saved(path, CHECKPOINT_KEYS, "checkpoint", "a gecode_warp training checkpoint", weights_only=False)
 
 
 def _check_flags(values: dict, given: set[str]) -> None:

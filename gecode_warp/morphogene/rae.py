@@ -31,6 +31,7 @@ from torch import nn
 
 from ..config import _COUNT, _NON_NEGATIVE, _POSITIVE, _check, _help
 from ..design import DesignSpace
+from ..torch_io import load_saved
 from .data import MORPH_DIM, MorphologyDataset, TreeDistanceTable
 from .trees import tree_edit_distance
 
@@ -453,20 +454,8 @@ ENCODER_KEYS = ("task", "num_slots", "config", "encoder")
 
 
 def read_encoder(path: str | Path) -> dict:
-  """The contents of an encoder file written by `save_encoder` (tensors on the CPU); FileNotFoundError if there is
-  no file, ValueError naming the path if it is not an encoder file."""
-  if not Path(path).is_file():
-    raise FileNotFoundError(f"no encoder file at {path}")
-  try:
-    payload = torch.load(path, map_location="cpu", weights_only=True)
-  except Exception as e:  # truncated files, other formats: torch raises RuntimeError, UnpicklingError, EOFError...
-    raise ValueError(f"{path} is not a readable encoder file ({type(e).__name__}: {e})") from e
-  missing = [k for k in ENCODER_KEYS if not isinstance(payload, dict) or k not in payload]
-  if missing:
-    raise ValueError(
-      f"{path} is not an RAE encoder file (python -m gecode_warp.rae writes them): it lacks {', '.join(missing)}"
-    )
-  return payload
+  """The contents of an encoder file written by `save_encoder` (tensors on the CPU; errors: `load_saved`)."""
+  return load_saved(path, ENCODER_KEYS, "encoder file", "an RAE encoder file (python -m gecode_warp.rae writes them)")
 
 
 def load_encoder(path: str | Path, device: torch.device | str = "cpu") -> MorphologyEncoder:
