@@ -442,13 +442,13 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
     changes = {"eval": cfg.eval, "eval_episodes": cfg.eval_episodes, "num_worlds": cfg.eval_episodes, "resume": None}
     changes["device"] = cfg.device
   else:
-    existing = Path(cfg.run_dir) / CHECKPOINT
+    resolved, existing = resolve(cfg), Path(cfg.run_dir) / CHECKPOINT
     if existing.exists():
       raise ValueError(
         f"{cfg.run_dir} already holds a run ({existing}): continue it with --resume {cfg.run_dir}, or give another "
         "--run-dir"
       )
-    return resolve(cfg), None
+    return resolved, None
   resolved = resolve(_with_fields(_saved_config(state, **changes), cfg, free & given))
   if cfg.resume and resolved.interactions <= state["interactions"]:
     raise ValueError(
