@@ -109,6 +109,40 @@ def test_crawler_cloning_bones():
     assert attrs.ext_start[0, s].item() == pytest.approx(0.0, abs=1e-12)
 
 
+def test_absent_slots_add_no_offset():
+  """[3.2, 16.2] o_b is 0 where slot b is absent: an absent slot's bone ends where its parent's does, and the body of
+  an absent child of an absent parent sits at that parent's frame (body_pos 0). Crawler leg 1 ends at (0.4, 0.4, 0)
+  [7.1]; slots "11" and "111" are absent in the initial design."""
+  space = DesignSpace("crawler")
+  state = space.initial(2)
+  geom = body_geometry(space, state.slot_active, space.decode(state))
+  slot = {n: i for i, n in enumerate(space.tree.names)}
+  leg_end = torch.tensor([[0.4, 0.4, 0.0]] * 2, dtype=torch.float64)
+  for name in ("11", "111"):
+    assert not state.slot_active[:, slot[name]].any()
+    torch.testing.assert_close(geom.bone_end[:, slot[name]], leg_end, atol=1e-12, rtol=0)
+  torch.testing.assert_close(geom.body_pos[:, slot["11"]], leg_end, atol=1e-12, rtol=0)
+  assert (geom.body_pos[:, slot["111"]] == 0).all()
+
+
+def test_root_frames_per_family():
+  """[6.4, 7.1-7.3] the 3D root frame and the Swimmer root frame are at the origin, the planar torso frame at
+  (0, 0, 1.25); the 3D root's offset latents move but the offset stays ignored (e_0 = s_0), so the legs still attach
+  at the sphere centre."""
+  for task, root in (("crawler", 0.0), ("swimmer", 0.0), ("cheetah", 1.25)):
+    space = DesignSpace(task)
+    state = space.initial(1)
+    geom = body_geometry(space, state.slot_active, space.decode(state))
+    torch.testing.assert_close(geom.body_pos[0, 0], torch.tensor([0.0, 0.0, root], dtype=torch.float64))
+  space = DesignSpace("crawler")
+  delta = torch.zeros(1, space.num_slots, 5, dtype=torch.float64)
+  delta[0, 0, :2] = 0.7
+  state = space.apply_attributes(space.initial(1), delta)
+  assert (state.latent[0, 0, :2] != space.initial(1).latent[0, 0, :2]).all()
+  geom = body_geometry(space, state.slot_active, space.decode(state))
+  assert (geom.body_pos[0, 1:5] == 0).all()
+
+
 def test_latent_round_trip_and_fold():
   space = DesignSpace("crawler")
   values = space.lower + torch.rand(7, space.num_slots, 5, dtype=torch.float64) * (space.upper - space.lower)

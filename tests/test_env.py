@@ -5,9 +5,12 @@ import subprocess
 import sys
 
 import mujoco
+import mujoco_warp as mjw
 import numpy as np
 import pytest
 import torch
+import warp as wp
+from gecode_warp.kernels.env_terms import make_ground_contact_kernel
 
 import gecode_warp
 from gecode_warp import TASK_NAMES, DesignSpace, get_task
@@ -274,9 +277,6 @@ def test_terraincrosser_starts_clear_of_the_ground():
   attrs[:, 1, 1] = -1.0 - env.space.initial_latent[1, 1].item()  # leg offset z -> -0.5: the foot starts 0.3 deep
   to_control(env, zeros(env, attributes=attrs))
   sim = env.sim
-  import mujoco_warp as mjw
-  import warp as wp
-
   mjw.kinematics(sim.model, sim.data)
   mjw.collision(sim.model, sim.data)
   nacon = int(wp.to_torch(sim.data.nacon)[0])
@@ -284,6 +284,37 @@ def test_terraincrosser_starts_clear_of_the_ground():
   assert not kept.any()
   lift = env.qpos[:, 1] - 1.25
   assert (lift > 0.04).all() and torch.allclose(lift / 0.05, (lift / 0.05).round(), atol=0.2)
+
+
+def test_only_solver_contacts_on_the_ground_flag_a_world_for_lifting():
+  """The raise-until-clear loop counts a contact only if it has the solver (CONSTRAINT) bit, touches a ground geom,
+  lies below nacon and belongs to a masked world; each world is counted once."""
+  kernel = make_ground_contact_kernel((0, 1))  # ground geoms 0 and 1
+  ints = lambda values: wp.array(values, dtype=int, device="cpu")  # noqa: E731
+  touching, count = ints([0, 0, 0, 0]), ints([0])
+  contacts = [  # (world, geoms, type bits)
+    (0, (0, 5), 0),  # filtered out: no CONSTRAINT bit
+    (1, (6, 1), 1),
+    (1, (0, 7), 3),  # world 1 again: counted once
+    (2, (5, 6), 1),  # no ground geom
+    (3, (0, 4), 1),  # world 3 is not masked
+    (2, (0, 4), 1),  # past nacon
+  ]
+  wp.launch(
+    kernel,
+    dim=len(contacts),
+    inputs=[
+      ints([5]),
+      wp.array([c[1] for c in contacts], dtype=wp.vec2i, device="cpu"),
+      ints([c[0] for c in contacts]),
+      ints([c[2] for c in contacts]),
+      ints([1, 1, 1, 0]),
+    ],
+    outputs=[touching, count],
+    device="cpu",
+  )
+  assert touching.numpy().tolist() == [0, 1, 0, 0]
+  assert count.numpy().tolist() == [1]
 
 
 def test_bad_actions_raise():

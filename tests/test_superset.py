@@ -88,8 +88,7 @@ def test_writer_and_set_const_match_the_compiler(name):
       g, ng = int(sm.geom_of_slot[s]), native.geom(f"{name_}_geom").id
       np.testing.assert_allclose(v["geom_size"][w, g], native.geom_size[ng], atol=1e-6)
       np.testing.assert_allclose(v["geom_pos"][w, g], native.geom_pos[ng], atol=1e-6)
-      z_ours, z_mj = quat_mat(v["geom_quat"][w, g])[:, 2], quat_mat(native.geom_quat[ng])[:, 2]
-      assert abs(abs(z_ours @ z_mj) - 1.0) < 1e-6  # same capsule axis (sign free)
+      assert abs(abs(v["geom_quat"][w, g] @ native.geom_quat[ng]) - 1.0) < 1e-6  # the same rotation (q ~ -q)
       np.testing.assert_allclose(v["geom_rbound"][w, g], native.geom_rbound[ng], rtol=1e-6)
       np.testing.assert_allclose(v["geom_aabb"][w, g].reshape(-1), native.geom_aabb[ng], atol=1e-6)
       if s > 0:
@@ -128,6 +127,11 @@ def test_writer_rejects_bad_input():
   attrs.radius[1, 1] = float("nan")
   with pytest.raises(ValueError, match="radius nan of design 1"):
     sm.write_attributes(state.slot_active, attrs, torch.tensor([0, 1]))
+  for axis in (0, 1):  # Crawler offsets are designed in xy, each within [-0.5, 0.5]
+    attrs = space.decode(state)
+    attrs.offset[0, 1, axis] = 0.9
+    with pytest.raises(ValueError, match=r"offset 0.9 of design 0, slot 1"):
+      sm.write_attributes(state.slot_active, attrs, torch.tensor([0, 1]))
   with pytest.raises(ValueError, match=r"\[K, 29\] bool"):
     sm.write_attributes(state.slot_active[:, :5], attrs, torch.tensor([0, 1]))
   with pytest.raises(ValueError, match="num_worlds must be >= 1, got 0"):
@@ -318,3 +322,21 @@ def test_masked_commit_equals_indexed_write():
   for f in DESIGN_FIELDS + DERIVED_FIELDS:
     torch.testing.assert_close(by_mask.view(f), by_index.view(f), rtol=0, atol=0)
   assert torch.equal(by_mask.geom_active, by_index.geom_active)
+
+
+def test_writer_body_frames_follow_the_spec():
+  """[16.2, 7.1, 7.3] the writer's body_pos: Swimmer's root at the origin; in the initial Crawler, the absent "11"
+  at leg 1's bone end (0.4, 0.4, 0) and "111", under the absent "11", at its parent's frame (0)."""
+  space = DesignSpace("swimmer")
+  sm = SupersetModel(space, 1)
+  sm.write(space.initial(1), torch.tensor([0]))
+  assert (sm.view("body_pos")[0, int(sm.body_of_slot[0])] == 0).all()
+  space = DesignSpace("crawler")
+  sm = SupersetModel(space, 2)
+  sm.write(space.initial(2), torch.tensor([1, 0]))
+  slot = {n: i for i, n in enumerate(space.tree.names)}
+  body_pos = sm.view("body_pos").double()
+  torch.testing.assert_close(
+    body_pos[:, int(sm.body_of_slot[slot["11"]])], torch.tensor([[0.4, 0.4, 0.0]] * 2, dtype=torch.float64)
+  )
+  assert (body_pos[:, int(sm.body_of_slot[slot["111"]])] == 0).all()
