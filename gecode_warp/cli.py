@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import types
 import typing
 from typing import Any, Literal
@@ -49,6 +50,33 @@ def _add_fields(parser: argparse.ArgumentParser, cls, prefix: str, defaults: boo
       parser.add_argument(flag, dest=prefix + f.name, type=base, choices=choices, default=default, help=help_text)
 
 
+class _Parser(argparse.ArgumentParser):
+  """An ArgumentParser whose usage errors are the message and a pointer to --help, not the whole usage block."""
+
+  def error(self, message: str):
+    self.exit(2, f"{self.prog}: error: {message}\n(`{self.prog} --help` lists every flag)\n")
+
+
+def _join_negative_values(argv: list[str]) -> list[str]:
+  """`--flag -1e-4` as `--flag=-1e-4`: argparse takes a value starting with "-" as a flag unless it is a plain
+  negative integer or decimal, so a negative number in scientific notation would be "expected one argument"."""
+  out: list[str] = []
+  for token in argv:
+    if out and out[-1].startswith("--") and "=" not in out[-1] and token.startswith("-") and _is_number(token):
+      out[-1] = f"{out[-1]}={token}"
+    else:
+      out.append(token)
+  return out
+
+
+def _is_number(token: str) -> bool:
+  try:
+    float(token)
+  except ValueError:
+    return False
+  return True
+
+
 def _build(cls, values: dict[str, Any], prefix: str):
   hints = typing.get_type_hints(cls)
   kwargs = {}
@@ -74,13 +102,15 @@ def parse_config(
   field name; `given`: the set of those whose flags appear in `argv`, e.g. {"task", "ppo.clip"}), so that a flag
   the command does not take is reported rather than a value the config then rejects. `finish(cfg, given)`, when
   passed, completes the parsed config and its result is returned. The ValueError or FileNotFoundError of either is a
-  usage error too. `prog` names the command in the usage line.
+  usage error too; a usage error prints its message and exits with status 2. `prog` names the command in the usage
+  line. A negative number in scientific notation may follow its flag (`--ppo.policy-lr -1e-4`).
   """
-  parser = argparse.ArgumentParser(prog=prog, description=description or cls.__doc__)
+  parser = _Parser(prog=prog, description=description or cls.__doc__)
   _add_fields(parser, cls, "")
+  argv = _join_negative_values(sys.argv[1:] if argv is None else argv)
   try:
     values = vars(parser.parse_args(argv))
-    flags = argparse.ArgumentParser(add_help=False)
+    flags = _Parser(add_help=False)
     _add_fields(flags, cls, "", defaults=False)
     given = set(vars(flags.parse_args(argv)))
     if check_flags is not None:

@@ -251,8 +251,17 @@ class Trainer:
     pending: dict[str, torch.Tensor] = {}
     t_log = time.perf_counter()
     steps_since = epochs_since = 0
+    first_epoch = self.epoch
     while self.epoch < epochs:
       stats = self.ppo.collect()
+      if lead and self.epoch == first_epoch:  # the first epoch can take minutes on CPU: say where it is
+        if self.env.device.type == "cuda":
+          torch.cuda.synchronize(self.env.device)
+        print(
+          f"[gecode_warp] epoch {self.epoch + 1}: rollout collected in {time.perf_counter() - t_log:.1f} s, "
+          f"updating ({self.ppo.cfg.passes} passes over {per_epoch} transitions)",
+          flush=True,
+        )
       losses = self.ppo.update(self.ppo.build_batch())
       losses.update({f"gecode/{k}": v for k, v in self.ppo.end_epoch().items()})  # the Morphogene pool's
       self.epoch += 1

@@ -47,7 +47,8 @@ def test_help_lists_every_field(capsys):
     (["--task", "nope"], "TrainConfig.task must be one of crawler, stepper,"),
     (["--ppo.minibatch", "0"], "PPOConfig.minibatch must be >= 1, got 0"),
     (["--ppo.gamma", "nan"], "PPOConfig.gamma must be in [0, 1], got nan"),
-    (["--ppo.policy-lr=-1e-4"], "PPOConfig.policy_lr must be > 0, got -0.0001"),
+    (["--ppo.policy-lr", "-1e-4"], "PPOConfig.policy_lr must be > 0, got -0.0001"),
+    (["--ppo.policy-lr=-1E-4"], "PPOConfig.policy_lr must be > 0, got -0.0001"),
     (["--ppo.policy-lr", "inf"], "PPOConfig.policy_lr must be > 0, got inf"),
     (["--ppo.minibatch", "20", "--ppo.batch", "10"], "PPOConfig.minibatch must be <= batch (10), got 20"),
     (["--gecode.lambda-hit", "inf"], "GeCodeConfig.lambda_hit must be >= 0, got inf"),
@@ -59,9 +60,11 @@ def test_help_lists_every_field(capsys):
 )
 def test_out_of_range_values_are_usage_errors(capsys, argv, message):
   with pytest.raises(SystemExit) as exit_info:
-    parse_config(TrainConfig, argv)
+    parse_config(TrainConfig, argv, prog="python -m gecode_warp.train")
   assert exit_info.value.code == 2
-  assert message in capsys.readouterr().err
+  err = capsys.readouterr().err
+  assert message in err
+  assert "usage:" not in err and err.endswith("(`python -m gecode_warp.train --help` lists every flag)\n")
 
 
 @pytest.mark.parametrize(

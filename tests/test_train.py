@@ -157,6 +157,19 @@ def test_a_log_window_averages_its_own_epochs(tmp_path, capsys):
   assert loss(every[1], "value") > 2e-4  # the epoch-2 value loss is not lost in the rounding
 
 
+def test_the_first_rollout_is_reported_before_its_update(tmp_path, capsys):
+  """A first epoch can take minutes on CPU, so its end of rollout is reported once, before the first log line."""
+  main(ARGS + ["--interactions", "240", "--log-every", "2", "--eval-every", "0", "--run-dir", str(tmp_path)])
+  out = capsys.readouterr().out.splitlines()
+  progress = [i for i, line in enumerate(out) if " rollout collected in " in line]
+  assert len(progress) == 1
+  assert re.fullmatch(
+    r"\[gecode_warp\] epoch 1: rollout collected in [0-9.]+ s, updating \(2 passes over 60 transitions\)",
+    out[progress[0]],
+  )
+  assert progress[0] < min(i for i, line in enumerate(out) if line.startswith("epoch"))
+
+
 def test_tensorboard_scalars_are_the_log_lines_values(tmp_path, capsys, short_cheetah):
   """Episodes truncated after 3 control steps finish within each epoch: the last log line's mean return and limb
   count are the TensorBoard episode/return and design/limbs of its step."""
