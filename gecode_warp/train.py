@@ -276,7 +276,7 @@ class Trainer:
         values = {k: v if k in stats else v / (world * epochs_since) for k, v in values.items()}
         elapsed = time.perf_counter() - t_log
         if lead:
-          self._log(values, steps_since / max(elapsed, 1e-9))
+          self._log(values, steps_since / max(elapsed, 1e-9), epochs * per_epoch - self.interactions)
         pending, steps_since, epochs_since, t_log = {}, 0, 0, time.perf_counter()
       t_aside = time.perf_counter()  # evaluations and checkpoints are left out of the logged steps/s
       if lead and cfg.eval_every and self.epoch % cfg.eval_every == 0:
@@ -289,14 +289,16 @@ class Trainer:
     if lead:
       self._writer.close()
 
-  def _log(self, values: dict[str, float], steps_per_s: float) -> None:
+  def _log(self, values: dict[str, float], steps_per_s: float, remaining: int) -> None:
+    """Print the log line of `values` (host floats); the eta is `remaining` interactions at `steps_per_s`."""
     episodes = values.pop("episodes")
     mean = lambda k: values.pop(k) / episodes if episodes else float("nan")  # noqa: E731
     ret, length, limbs = mean("return_sum"), mean("length_sum"), mean("limb_sum")
     overflows = int(values.pop("overflow_episodes"))
     non_finite = int(values.pop("non_finite_episodes"))
     print(
-      f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s | episodes {int(episodes):6d}"
+      f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s"
+      f" | eta {_clock(remaining / max(steps_per_s, 1e-9))} | episodes {int(episodes):6d}"
       f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {values['policy_loss']:+.4f}"
       f" | value {values['value_loss']:.4f}"
       + (
@@ -369,6 +371,12 @@ class Trainer:
       "returns": returns.cpu().tolist(),
       "best": [(float(returns[w]), export_mjcf(env.space, designs, w)) for w in order],
     }
+
+
+def _clock(seconds: float) -> str:
+  """`seconds` as h:mm:ss."""
+  minutes, sec = divmod(round(seconds), 60)
+  return f"{minutes // 60}:{minutes % 60:02d}:{sec:02d}"
 
 
 def _saved_config(state: dict, **changes) -> TrainConfig:

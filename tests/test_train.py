@@ -260,8 +260,9 @@ def test_logged_rate_leaves_out_evaluations_and_checkpoints(tmp_path, capsys, mo
   monkeypatch.setattr(Trainer, "save", advancing(Trainer.save, 1000.0))
   flags = ["--interactions", "180", "--eval-every", "2", "--eval-episodes", "1", "--checkpoint-every", "1"]
   main(ARGS + flags + ["--run-dir", str(tmp_path)])
-  rates = re.findall(r"\|\s+(\d+) steps/s", capsys.readouterr().out)
-  assert rates == ["60", "60", "60"]
+  out = capsys.readouterr().out
+  assert re.findall(r"\|\s+(\d+) steps/s", out) == ["60", "60", "60"]
+  assert re.findall(r"\| eta (\S+) \|", out) == ["0:00:02", "0:00:01", "0:00:00"]  # 120, 60, 0 steps to go
 
 
 def test_deterministic_evaluation_exports_designs(tmp_path, capsys):
