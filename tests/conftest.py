@@ -12,6 +12,7 @@ from gecode_warp.morphogene.genes import MorphogeneConfig
 from gecode_warp.morphogene.rae import MorphologyEncoder, RAEConfig
 from gecode_warp.ppo.bodygen import BodyGenPPO
 from gecode_warp.ppo.gecode import GeCodePPO
+from gecode_warp.tasks import get_task
 
 wp.config.log_level = wp.LOG_WARNING
 
@@ -21,6 +22,19 @@ def _learner(algo: str, env: CoDesignEnv, cfg: PPOConfig) -> BodyGenPPO:
     return BodyGenPPO(env, cfg)
   encoder = MorphologyEncoder(env.num_limbs, RAEConfig(), env.spec.name).to(env.device).eval().requires_grad_(False)
   return GeCodePPO(env, cfg, encoder, MorphogeneConfig())
+
+
+@pytest.fixture(scope="session")
+def cheetah_env():
+  """`make(worlds, control_steps=2)`: a reset Cheetah env (seed 0) whose episodes are truncated after `control_steps`
+  control steps, so an episode is 6 design and `control_steps` control transitions."""
+
+  def make(worlds: int, control_steps: int = 2) -> CoDesignEnv:
+    env = CoDesignEnv(dataclasses.replace(get_task("cheetah"), max_control_steps=control_steps), worlds, seed=0)
+    env.reset()
+    return env
+
+  return make
 
 
 @pytest.fixture

@@ -101,3 +101,15 @@ def test_configs_reject_bad_values_when_built_in_code():
     RAERunConfig(eval_size=1)
   with pytest.raises(ValueError, match=r"RAERunConfig.spearman_pairs must be >= 1, got 0"):
     RAERunConfig(spearman_pairs=0)
+
+
+def test_learning_defaults_are_the_papers_table():
+  """Paper App. Hyperparameters and spec 12.1 / 13.6: PPO gamma 0.995, lambda_GAE 0.95, clip 0.2, Adam lr 5e-5 (actor)
+  and 3e-4 (critic), gradient-norm clip 40, 10 passes, minibatch 2048, batch 50 000; GeCode N_G 5, tau_sim 0.4,
+  lambda_hit 1000, eta 0.1, H_min 5, N_top 5, temperature 1 -- in the CLI's GeCodeConfig and in MorphogeneConfig."""
+  ppo = PPOConfig()
+  assert (ppo.gamma, ppo.gae_lambda, ppo.clip, ppo.policy_lr, ppo.value_lr) == (0.995, 0.95, 0.2, 5e-5, 3e-4)
+  assert (ppo.grad_clip, ppo.passes, ppo.minibatch, ppo.batch) == (40.0, 10, 2048, 50_000)
+  for genes in (GeCodeConfig(), MorphogeneConfig()):
+    assert (genes.num_genes, genes.tau_sim, genes.lambda_hit, genes.eta) == (5, 0.4, 1000.0, 0.1)
+    assert (genes.min_hits, genes.top_n, genes.temperature) == (5, 5, 1.0)

@@ -11,7 +11,7 @@ from test_host_sync import HostSyncGuard
 
 from gecode_warp.cli import parse_config
 from gecode_warp.config import PPOConfig, TrainConfig
-from gecode_warp.env import CoDesignEnv
+from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
 from gecode_warp.morphogene.genes import MorphogeneConfig, proximity_hit
 from gecode_warp.morphogene.rae import MorphologyEncoder, RAEConfig, load_encoder
 from gecode_warp.ppo.gecode import GeCodePPO
@@ -175,3 +175,60 @@ def test_the_proximity_bonus_goes_to_design_targets_not_to_the_pool():
   # the episode's design states, in slot 0 of their world's buffer
   assert d.ready[:, 0].all() and not d.ready[:, 1:].any()
   torch.testing.assert_close(d.target[:, 0], (returns + 1000.0)[:, None].expand(n, d.num_steps))
+
+
+def _info(n, committed, done):
+  return {
+    "design_committed": torch.full((n,), committed),
+    "episode_done": torch.full((n,), done),
+    "episode_return": torch.zeros(n),
+    "episode_length": torch.full((n,), 7),
+  }
+
+
+def test_the_hit_rate_is_over_finished_episodes(cheetah_env, learner):
+  """end_epoch's hit rate: hits among the episodes that finished in the epoch. One of two worlds finished (a hit); the
+  other world's running episode also hit, but has not finished: the rate is 1 / 1, not 2 / 1."""
+  torch.manual_seed(0)
+  ppo = learner("gecode", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1))
+  ep = ppo.episodes
+  ep["done"][0] = torch.tensor([True, False])
+  ep["hit"][0] = torch.tensor([True, True])
+  assert ppo.end_epoch()["hit_rate"].item() == 1.0
+
+
+def test_a_finished_episode_reports_the_code_of_its_committed_design(cheetah_env, learner):
+  """Spec 13.5.2: record the final design's code z_ik for the Morphogene update. At the step an episode ends the env
+  has already reset that world, so the code must be the one kept at its commit (7, ..., 7 here), not the code of
+  the world's new initial design."""
+  torch.manual_seed(0)
+  ppo = learner("gecode", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1))
+  ppo.code.fill_(7.0)
+  ppo.after_step(0, _info(2, committed=False, done=True))
+  assert (ppo.episodes["code"][0] == 7.0).all()
+
+
+def test_a_finished_episodes_last_state_is_valued_under_that_episodes_gene(cheetah_env, learner):
+  """Spec 12.4.2: a row that ended an episode bootstraps on V of its stored final observation; under GeCode the
+  critic is gene-conditioned (spec 13.7) and that state belongs to the finished episode, so V uses its Morphogene,
+  not the one the world drew for its next episode. Cheetah episodes truncated after 2 control steps (t = 7); the
+  truncated row's target is r + gamma V(final obs, old gene) (the recursion is cut there), in units of the tracker
+  before the batch (its prior, std 1)."""
+  torch.manual_seed(0)
+  ppo = learner("gecode", cheetah_env(4), PPOConfig(batch=32, minibatch=8, passes=1))
+  with torch.no_grad():  # make the gene matter to the control critic's value
+    ppo.critic.ada[STAGE_CONTROL].modulation.bias.add_(1.0)
+    ppo.critic.heads[STAGE_CONTROL][-1].weight.mul_(100.0)
+  ppo.collect()
+  s = ppo.store
+  t = 7
+  assert s["done"][t].all() and not s["terminated"][t].any()
+  old, new = s["gene"][t], s["gene"][t + 1]
+  assert (old != new).any(1).any()  # some world drew another anchor for its next episode
+  batch = ppo.build_batch()
+  with torch.no_grad():
+    rows = ppo.obs_norm(s["final_rows"][t])
+    v_final = ppo.critic.stage_value(STAGE_CONTROL, rows, s["final_index"][t], s["final_valid"][t], old)
+  expected = s["reward"][t] + ppo.cfg.gamma * v_final
+  target = batch.target[: 8 * 4].view(8, 4)[t] * ppo.control_scale.std.float()
+  torch.testing.assert_close(target, expected, rtol=1e-5, atol=1e-4)

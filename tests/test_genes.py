@@ -174,3 +174,100 @@ def test_when_every_anchor_misses_h_min_the_best_ranked_one_survives():
   assert out["judged"].item() and out["hits"].tolist() == [1, 1, 1]
   assert pool.alive.tolist() == [False, False, True] and out["eliminated"].tolist() == [True, True, False]
   assert pool.probs.tolist() == [0.0, 0.0, 1.0] and pool.best() == 2
+
+
+def _judge(genes, gene_index, codes, returns, hit, lengths=None, valid=None, **cfg):
+  """One judged window (window_steps 0) of a pool of `genes`; returns (pool, update stats)."""
+  pool = MorphogenePool(torch.tensor(genes), MorphogeneConfig(num_genes=len(genes), window_steps=0, **cfg))
+  k = len(gene_index)
+  lengths = torch.full((k,), 30) if lengths is None else torch.tensor(lengths)
+  valid = torch.ones(k, dtype=torch.bool) if valid is None else torch.tensor(valid)
+  out = pool.update(
+    torch.tensor(gene_index), torch.tensor(codes), torch.tensor(returns), lengths, torch.tensor(hit), valid
+  )
+  return pool, out
+
+
+def test_beta_divides_by_the_magnitude_of_a_negative_global_return():
+  """Paper Eq. (update): beta_i = min(1, (R_glob - R_loc_i) / max(|R_glob|, 1)). Anchor 0's best hit returns -5 at
+  code (0, 1), anchor 1's -4 at (1, 0): R_glob = -4, so beta_0 = (-4 + 5) / 4 = 0.25 (not 1 / max(-4, 1) = 1) and
+  G_0 <- 0.9 (1, 1) + 0.1 (0.75 (0, 1) + 0.25 (1, 0)) = (0.925, 0.975)."""
+  pool, out = _judge(
+    [[1.0, 1.0], [0.0, 1.0]], [0, 1], [[0.0, 1.0], [1.0, 0.0]], [-5.0, -4.0], [True, True], min_hits=1, top_n=1
+  )
+  torch.testing.assert_close(out["beta"], torch.tensor([0.25, 0.0]))
+  torch.testing.assert_close(pool.genes[0], torch.tensor([0.925, 0.975]))
+
+
+def test_beta_is_capped_at_one():
+  """Paper Eq. (update): beta_i = min(1, ...). Anchor 0's best hit returns -10, the global best 10: (10 + 10) / 10 = 2
+  is capped to 1, so the target is z_glob = (0, 2) itself and G_0 <- 0.9 (2, 0) + 0.1 (0, 2) = (1.8, 0.2) (an
+  uncapped beta 2 would extrapolate to -z_loc + 2 z_glob)."""
+  pool, out = _judge(
+    [[2.0, 0.0], [1.0, 1.0]], [0, 1], [[2.0, 0.0], [0.0, 2.0]], [-10.0, 10.0], [True, True], min_hits=1, top_n=1
+  )
+  torch.testing.assert_close(out["beta"], torch.tensor([1.0, 0.0]))
+  torch.testing.assert_close(pool.genes[0], torch.tensor([1.8, 0.2]))
+
+
+def test_an_anchor_without_hits_does_not_move():
+  """Spec 13.5.5: the update applies to every i with K_i non-empty. Anchor 1 has no hit (its episode missed), so it
+  stays at (0, 3), while anchor 0 moves to 0.9 (1, 0) + 0.1 (0, 1) = (0.9, 0.1)."""
+  pool, _ = _judge(
+    [[1.0, 0.0], [0.0, 3.0]], [0, 1], [[0.0, 1.0], [5.0, 5.0]], [1.0, 2.0], [True, False], min_hits=0, top_n=1
+  )
+  torch.testing.assert_close(pool.genes, torch.tensor([[0.9, 0.1], [0.0, 3.0]]))
+
+
+def test_the_window_counts_the_lengths_of_finished_episodes_only():
+  """MorphogeneConfig.window_steps: the pool gathers the *finished* episodes' lengths until they sum to the window.
+  One valid 30-step episode and an invalid entry of length 500 (not a finished episode): 30 of a 100-step window
+  gathered, no judgment yet."""
+  pool = MorphogenePool(torch.eye(2), MorphogeneConfig(num_genes=2, window_steps=100))
+  out = pool.update(
+    torch.tensor([0, 1]),
+    torch.eye(2),
+    torch.tensor([1.0, 2.0]),
+    torch.tensor([30, 500]),
+    torch.tensor([True, True]),
+    torch.tensor([True, False]),
+  )
+  assert pool.gathered_steps.item() == 30 and not out["judged"].item()
+  torch.testing.assert_close(pool.probs, torch.full((2,), 0.5))
+
+
+def test_the_fallback_survivor_has_the_most_hits_before_the_best_q():
+  """Spec 13.7: when all Morphogenes would be eliminated, keep the one with the most hits (ties broken by higher
+  q_i). H_min 5; anchor 0 has 2 hits (returns 1, 1: q = 1), anchor 1 one hit (return 50: q = 50): anchor 0 is kept
+  although its q is lower, and gets p = 1."""
+  pool, out = _judge(
+    [[1.0, 0.0], [0.0, 1.0]],
+    [0, 0, 1],
+    [[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]],
+    [1.0, 1.0, 50.0],
+    [True] * 3,
+    min_hits=5,
+    top_n=2,
+  )
+  assert out["hits"].tolist() == [2, 1]
+  assert pool.alive.tolist() == [True, False] and pool.probs.tolist() == [1.0, 0.0]
+
+
+def test_a_cosine_equal_to_tau_sim_is_a_hit():
+  """Paper Eq. (proximity_reward) and spec 13.4: hit = 1[cos(z, G) >= tau_sim]. cos((1, 1, 1, 1), (1, 0, 0, 0)) = 1/2
+  exactly, so with tau_sim = 0.5 it is a hit (and cos 1 / (2 sqrt 3) ~ 0.29 against (1, -1, 1, 0) is not)."""
+  cfg = MorphogeneConfig(tau_sim=0.5)
+  codes = torch.tensor([[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0]])
+  genes = torch.tensor([[1.0, 0.0, 0.0, 0.0], [1.0, -1.0, 1.0, 0.0]])
+  assert proximity_hit(codes, genes, cfg).tolist() == [True, False]
+
+
+def test_episodes_draw_anchors_with_the_sampling_probabilities():
+  """Paper Sec. Morphogene-Conditioned Rollout: each rollout samples i ~ p. With p = (0.6, 0.3, 0.1) over three
+  anchors (two anchors cannot tell a reversed Gumbel from the right one: their difference is symmetric), 20 000 draws
+  hit each anchor with frequency p_i (binomial s.e. <= 0.0035)."""
+  pool = MorphogenePool(torch.eye(3), MorphogeneConfig(num_genes=3, window_steps=0))
+  pool.probs.copy_(torch.tensor([0.6, 0.3, 0.1]))
+  draws = pool.sample(20000, torch.Generator().manual_seed(0))
+  freq = torch.bincount(draws, minlength=3).float() / 20000
+  torch.testing.assert_close(freq, torch.tensor([0.6, 0.3, 0.1]), rtol=0.0, atol=0.015)

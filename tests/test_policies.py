@@ -4,11 +4,13 @@ import math
 
 import pytest
 import torch
+from torch import nn
 from torch.distributions import Categorical, Normal
 
 from gecode_warp import get_task
-from gecode_warp.env import EnvActions
+from gecode_warp.env import STAGE_CONTROL, EnvActions
 from gecode_warp.policies import BodyGenCritic, BodyGenPolicy, LimbTransformer
+from gecode_warp.policies.transformer import _Block
 
 CRAWLER = get_task("crawler")
 B, L = 6, 7
@@ -263,3 +265,59 @@ def test_gene_conditioning():
   critic = BodyGenCritic(spec, GeneConditioning())
   v1, v2 = critic(obs.float(), index, valid, stage, gene), critic(obs.float(), index, valid, stage, -gene)
   assert not torch.allclose(v1, v2)
+
+
+def test_design_stacks_read_the_depth_one_hot_and_the_five_latents():
+  """Spec 12.2: the topology and attribute stacks take the depth one-hot and the 5 latents of the row (d_in =
+  max_depth + 5): columns 0..max_depth-1 and the last 5 of the D-wide row [6.3]."""
+  spec = get_task("crawler")
+  policy = BodyGenPolicy(spec)
+  d = spec.obs_dim
+  rows = torch.arange(float(d))[None, None]
+  expected = list(range(spec.max_depth)) + list(range(d - 5, d))
+  assert policy.design_rows(rows)[0, 0].tolist() == [float(c) for c in expected]
+
+
+def test_critic_head_is_tanh_after_both_hidden_layers():
+  """Spec 12.2 (critic): per-body MLP 64 -> 512 -> 256 with tanh after each layer, then Linear(256 -> 1), read at
+  the root row. Worked through with the head's own weights on the stack's root features."""
+  spec = get_task("cheetah")
+  torch.manual_seed(0)
+  critic = BodyGenCritic(spec)
+  rows = torch.randn(2, 3, spec.obs_dim)
+  index = torch.tensor([[0, 1, 2], [0, 1, 2]])
+  valid = torch.tensor([[True, True, False], [True, True, True]])
+  with torch.no_grad():
+    lin1, lin2, lin3 = critic.heads[STAGE_CONTROL][0], critic.heads[STAGE_CONTROL][2], critic.heads[STAGE_CONTROL][4]
+    lin3.weight.mul_(100.0)  # make the output layer matter (default init is 0.1-scaled)
+    lin2.weight.mul_(5.0)  # push pre-activations into the region where tanh and other squashers differ
+    root = critic.stacks[STAGE_CONTROL](rows, index, valid, root_only=True)
+    expected = lin3(torch.tanh(lin2(torch.tanh(lin1(root))))).squeeze(-1)
+    torch.testing.assert_close(critic.stage_value(STAGE_CONTROL, rows, index, valid), expected)
+    assert (lin2(torch.tanh(lin1(root))) < -0.5).any()  # negative pre-activations are present
+
+
+def test_a_block_is_pre_ln_single_head_attention_then_a_silu_mlp():
+  """Spec 12.2: each block is x + Attn(LN(x)) with single-head attention, bias-carrying fused Q, K, V maps, scale
+  1/sqrt(64), softmax over the unpadded keys and no output projection; then x + MLP(LN(x)) with MLP Linear(64 -> 256)
+  -> SiLU -> Linear(256 -> 64). Written out with the block's own weights. (In the suite, a wrong scale, activation or
+  missing MLP LN only showed as a tolerance miss of the packed-versus-padded comparisons.)"""
+  torch.manual_seed(0)
+  block = _Block(64, 256)
+  with torch.no_grad():
+    block.qkv.weight.mul_(4.0)  # sharp attention: a wrong scale shows
+    block.mlp[0].weight.mul_(3.0)  # pre-activations of a few units where SiLU and GELU differ
+  x = torch.randn(1, 3, 64)
+  padding = torch.tensor([[False, False, True]])
+  with torch.no_grad():
+    ln = nn.functional.layer_norm
+    a = ln(x, (64,), block.attn_norm.weight, block.attn_norm.bias)
+    q, k, v = (a @ block.qkv.weight.T + block.qkv.bias).chunk(3, dim=-1)
+    scores = (q @ k.transpose(1, 2)) / math.sqrt(64.0)
+    scores = scores.masked_fill(padding[:, None, :], -math.inf)
+    h = x + torch.softmax(scores, -1) @ v
+    m = ln(h, (64,), block.mlp_norm.weight, block.mlp_norm.bias)
+    hidden = m @ block.mlp[0].weight.T + block.mlp[0].bias
+    expected = h + (hidden * torch.sigmoid(hidden)) @ block.mlp[2].weight.T + block.mlp[2].bias
+    out = block(x, padding)
+  torch.testing.assert_close(out[:, :2], expected[:, :2], rtol=1e-5, atol=1e-5)

@@ -8,11 +8,11 @@ import math
 
 import pytest
 import torch
+from torch import nn
 
 from gecode_warp.config import PPOConfig
-from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
-from gecode_warp.ppo.bodygen import BodyGenPPO, _standardise
-from gecode_warp.tasks import get_task
+from gecode_warp.env import STAGE_CONTROL
+from gecode_warp.ppo.bodygen import BodyGenPPO, _standardise, _step
 
 WORLDS, HORIZON = 4, 10
 
@@ -23,12 +23,11 @@ def fork(ppo: BodyGenPPO) -> BodyGenPPO:
 
 
 @pytest.fixture(scope="module")
-def rollout():
+def rollout(cheetah_env):
   """A Cheetah learner after one 10-step rollout of 4 worlds whose episodes are truncated after 2 control steps: an
   8-step episode per world (6 design + 2 control steps), so a truncated row and 6 ready design states, then the next
   episode's first 2 design states, which wait in the design buffer. Tests fork it rather than change it."""
-  env = CoDesignEnv(dataclasses.replace(get_task("cheetah"), max_control_steps=2), WORLDS, seed=0)
-  env.reset()
+  env = cheetah_env(WORLDS)
   torch.manual_seed(0)
   ppo = BodyGenPPO(env, PPOConfig(batch=WORLDS * HORIZON, minibatch=32, passes=2))
   ppo.collect()
@@ -136,3 +135,134 @@ def test_every_pass_reshuffles_the_stage_ordered_batch(built):
     assert torch.equal(order.sort().values, torch.arange(key.shape[0]))
     assert (key[order].diff() >= 0).all()
   assert not torch.equal(orders[0], orders[1])
+
+
+def test_gradients_are_norm_clipped_before_the_step():
+  """Spec 12.1: gradient clipping to a global norm (40), applied to each optimiser's parameters. A gradient (30, 40)
+  of norm 50 is scaled to norm 40, (24, 32); with plain SGD of lr 1 from 0 the weight becomes -(24, 32)."""
+  lin = nn.Linear(2, 1, bias=False)
+  with torch.no_grad():
+    lin.weight.zero_()
+  optimiser = torch.optim.SGD(lin.parameters(), lr=1.0)
+  loss = lin(torch.tensor([[30.0, 40.0]])).sum()
+  _step(optimiser, loss, 40.0, [])
+  torch.testing.assert_close(lin.weight.detach(), torch.tensor([[-24.0, -32.0]]))
+
+
+def test_the_horizon_rounds_up_so_an_epoch_has_at_least_a_batch(cheetah_env):
+  """Spec 12.1: a batch per epoch is >= 50 000 transitions; PPOConfig: horizon = ceil(batch / num_worlds). A batch of
+  10 over 4 worlds needs a horizon of 3 (12 transitions), not 2 (8 < 10)."""
+  env = cheetah_env(4)
+  ppo = BodyGenPPO(env, PPOConfig(batch=10, minibatch=2, passes=1))
+  assert ppo.horizon == 3 and ppo.horizon * env.num_worlds >= 10
+
+
+def test_rollouts_act_on_normalised_rows(cheetah_env):
+  """Spec 12.3: the observation normaliser is frozen during sampling, and the policy reads normalised rows [12.2].
+  With a normaliser of mean 1 and std 2, the rollout's actions and log-probabilities are the policy's on
+  (x - 1) / 2."""
+  env = cheetah_env(2)
+  torch.manual_seed(0)
+  ppo = BodyGenPPO(env, PPOConfig(batch=4, minibatch=2, passes=1))
+  ppo.obs_norm.mean.fill_(1.0)
+  ppo.obs_norm.var.fill_(4.0)
+  ppo.obs_norm.count.fill_(10.0)
+  obs = env.obs
+  _, log_prob = ppo.act(obs, deterministic=True)
+  with torch.no_grad():
+    rows = ((obs.limb_obs - 1.0) / (2.0 + 1e-8)).clamp(-10, 10)
+    _, expected = ppo.policy.sample_all_stages(rows, obs.limb_index, obs.limb_valid, obs.stage, True)
+  torch.testing.assert_close(log_prob, expected)
+
+
+def test_logged_limbs_are_those_of_the_finished_episodes_designs(cheetah_env):
+  """EPISODE_STATS: limb_sum sums the limb counts of the episodes that ended in the rollout (the design each one
+  committed and ran, spec 12.7 logging), not of the initial design the world was reset to. Cheetah with one
+  control step: every world's episode ends at t = 6, the designs then hold the limbs of the final observation."""
+  env = cheetah_env(4, control_steps=1)
+  torch.manual_seed(0)
+  ppo = BodyGenPPO(env, PPOConfig(batch=28, minibatch=4, passes=1))
+  stats = ppo.collect()
+  s = ppo.store
+  assert s["done"][6].all() and stats["episodes"].item() == 4
+  final = s["final_valid"][6].sum(1)
+  assert final.sum().item() != env.obs.limb_valid.sum().item()  # the designs grew or shrank: the two counts differ
+  assert stats["limb_sum"].item() == final.sum().item()
+
+
+@pytest.fixture(scope="module")
+def cheetah_rollout(cheetah_env):
+  """A Cheetah learner (2 worlds, horizon 7) after one rollout: each world's 6 design steps and first control step,
+  so 2 valid control states and no ready design state. Tests fork it."""
+  env = cheetah_env(2)
+  torch.manual_seed(0)
+  ppo = BodyGenPPO(env, PPOConfig(batch=14, minibatch=1, passes=2, cuda_graphs=False))
+  ppo.collect()
+  return ppo
+
+
+def test_update_losses_are_means_over_every_minibatch_step_of_every_pass(cheetah_rollout):
+  """BodyGenPPO.update returns the mean losses of its steps: 2 passes x floor(M_valid / minibatch) critic steps; the
+  reported value loss is their average."""
+  ppo = fork(cheetah_rollout)
+  batch = ppo.build_batch()
+  losses = []
+  step = ppo._critic_step
+
+  def spy(*args):
+    loss = step(*args)
+    losses.append(loss.item())
+    return loss
+
+  ppo._critic_step = spy
+  out = ppo.update(batch)
+  assert len(losses) == 2 * int(batch.valid.sum()) == 4
+  assert out["value_loss"].item() == pytest.approx(sum(losses) / len(losses), rel=1e-5)
+
+
+def test_the_ratio_is_clipped_symmetrically_above_one(cheetah_rollout):
+  """Spec 12.5: surrogate -E[min(rho A, clip(rho, 0.8, 1.2) A)]. One minibatch of both control states, every ratio 2
+  (old log-probabilities lowered by log 2), advantages +1 and -1: -min(2, 1.2) = -1.2 and -min(-2, -1.2) = 2, so the
+  policy loss is (-1.2 + 2) / 2 = 0.4 (an upper clip at 1.4 would give 0.3)."""
+  ppo = fork(cheetah_rollout)
+  batch = ppo.build_batch()
+  assert int(batch.valid.sum()) == 2
+  ppo.cfg = dataclasses.replace(ppo.cfg, minibatch=2, passes=1)
+  advantage = torch.where(batch.valid.cumsum(0) <= 1, 1.0, -1.0)
+  shifted = dataclasses.replace(batch, log_prob=batch.log_prob - math.log(2.0), advantage=advantage)
+  out = ppo.update(shifted)
+  assert out["policy_loss"].item() == pytest.approx(0.4, abs=1e-5)
+  assert out["clip_fraction"].item() == 1.0
+
+
+def test_the_critic_loss_is_the_mse_to_the_scaled_targets(cheetah_rollout):
+  """Spec 12.4.6: the critic loss is the MSE between the critic output and the scaled targets. One pass, one
+  minibatch of both control states: the reported value loss is mean((V - target)^2) with V the control critic's
+  output before its step."""
+  ppo = fork(cheetah_rollout)
+  batch = ppo.build_batch()
+  ppo.cfg = dataclasses.replace(ppo.cfg, minibatch=2, passes=1)
+  v = batch.valid
+  with torch.no_grad():
+    pred = ppo.critic.stage_value(STAGE_CONTROL, ppo.obs_norm(batch.rows[v]), batch.index[v], batch.valid_rows[v])
+  expected = (pred - batch.target[v]).pow(2).mean().item()
+  assert abs(expected - (pred - batch.target[v]).abs().mean().item()) > 1e-3  # the two losses differ here
+  assert ppo.update(batch)["value_loss"].item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_the_control_tracker_folds_in_the_control_value_targets(cheetah_rollout):
+  """Spec 12.4.6: update the return trackers with their targets. The rollout's only control states are each world's
+  first control step t = 6, whose episode runs on past the horizon: target G = V_6 + A_6 = r_6 + gamma V(s_7). The
+  control tracker (prior: one observation, mean 0, variance 1) pooled with these 2 targets has mean sum(G) / 3 and
+  variance (1 + 2 var(G) + (2 / 3) mean(G)^2) / 3."""
+  ppo = fork(cheetah_rollout)
+  ppo.build_batch()
+  s = ppo.store
+  assert (s["stage"][6] == STAGE_CONTROL).all() and not s["done"][6].any()
+  with torch.no_grad():
+    v_next = ppo.critic.stage_value(STAGE_CONTROL, ppo.obs_norm(s["rows"][7]), s["index"][7], s["valid_rows"][7])
+  g = (s["reward"][6] + ppo.cfg.gamma * v_next).double()
+  m, v = g.mean(), g.var(unbiased=False)
+  assert ppo.control_scale.count.item() == 3.0
+  torch.testing.assert_close(ppo.control_scale.mean, g.sum() / 3, rtol=1e-4, atol=1e-5)
+  torch.testing.assert_close(ppo.control_scale.var, (1 + 2 * v + 2 / 3 * m**2) / 3, rtol=1e-4, atol=1e-5)

@@ -12,9 +12,12 @@ import torch.nn.functional as F
 from gecode_warp import rae as rae_cli
 from gecode_warp.design import DesignSpace
 from gecode_warp.geometry import body_geometry
+from gecode_warp.morphogene import rae as rae_module
 from gecode_warp.morphogene.data import MORPH_DIM, MorphologyDataset, TreeDistanceTable, morphology_vectors
 from gecode_warp.morphogene.rae import (
+  RAE,
   RAEConfig,
+  RAEEncoder,
   attribute_loss,
   encode_dataset,
   evaluate_rae,
@@ -268,3 +271,65 @@ def test_cli_rejects_a_device_warp_cannot_run_on(capsys):
     rae_cli.main(["--task", "cheetah", "--device", "meta"])
   assert exit_info.value.code == 2
   assert "device must be cpu or cuda[:index] (the devices Warp simulates on), got 'meta'" in capsys.readouterr().err
+
+
+SMALL_RAE = RAEConfig(token_dim=8, code_dim=3, layers=1, heads=2)
+
+
+def test_the_code_mean_pools_the_present_slots():
+  """Spec 13.7: per-slot tokens mean-pooled to the code; absent slots are not limbs (the mask chi). The code is the
+  head of the mean of the encoder's token features over the present slots: 2 of 4 here, so the sum over them / 2."""
+  torch.manual_seed(0)
+  enc = RAEEncoder(4, SMALL_RAE).eval()
+  vec = torch.randn(1, 4, 12)
+  presence = torch.tensor([[True, True, False, False]])
+  with torch.no_grad():
+    tokens = enc.token(torch.cat([vec, enc.slot_embed.weight[None]], -1))
+    h = enc.blocks(tokens, src_key_padding_mask=~presence)
+    expected = enc.head((h[0, 0] + h[0, 1]) / 2.0)
+    torch.testing.assert_close(enc(vec, presence)[0], expected)
+
+
+def test_absent_slots_do_not_reach_the_code():
+  """Spec 13.1 / 13.7: the morphology vector of a design is its present slots (chi marks them); what an absent slot
+  holds must not change the code. The present slots' rows stay fixed while the absent ones are filled with noise."""
+  torch.manual_seed(0)
+  enc = RAEEncoder(4, SMALL_RAE).eval()
+  vec = torch.randn(1, 4, 12)
+  presence = torch.tensor([[True, True, False, False]])
+  noisy = vec.clone()
+  noisy[0, 2:] = 100.0 * torch.randn(2, 12)
+  with torch.no_grad():
+    torch.testing.assert_close(enc(noisy, presence), enc(vec, presence))
+
+
+def test_the_tree_loss_draws_at_most_max_triplets_anchors(monkeypatch):
+  """Paper table: "Maximum tree triplets per batch 64" (RAEConfig.max_triplets); candidates are a separate count
+  (tree_candidates). With max_triplets 2 and tree_candidates 6 on a batch of 8, the tree loss sees 2 anchors and 6
+  candidates."""
+  seen = {}
+  real = rae_module.tree_triplet_loss
+
+  def spy(unit, anchors, candidates, ted, margin):
+    seen["anchors"], seen["candidates"] = anchors.shape[0], candidates.shape[0]
+    return real(unit, anchors, candidates, ted, margin)
+
+  monkeypatch.setattr(rae_module, "tree_triplet_loss", spy)
+  cfg = dataclasses.replace(SMALL_RAE, max_triplets=2, tree_candidates=6)
+  torch.manual_seed(0)
+  model = RAE(3, cfg)
+  presence = torch.tensor([[True, True, True], [True, True, False], [True, False, False], [True, True, True]] * 2)
+  classes = torch.tensor([0, 1, 2, 0] * 2)
+  table = TreeDistanceTable(["((()))", "(())", "()"])
+  rae_losses(model, cfg, torch.randn(8, 3, 12), presence, classes, table, torch.Generator().manual_seed(0))
+  assert seen == {"anchors": 2, "candidates": 6}
+
+
+def test_rae_defaults_are_the_papers_table():
+  """Paper App. Hyperparameters (table "Hyperparameters of GeCode"): lambda_topo 8e-3, tau_topo 0.1, lambda_tree
+  0.01, delta_tree 0.2, lambda_reg 0.01, lambda_mask 1.0, 64 triplets, token 128, d_g 32, Adam 5e-4, batch 2048,
+  100 epochs."""
+  cfg = RAEConfig()
+  assert (cfg.lambda_topo, cfg.tau_topo, cfg.lambda_tree, cfg.delta_tree) == (8e-3, 0.1, 0.01, 0.2)
+  assert (cfg.lambda_reg, cfg.lambda_mask, cfg.max_triplets) == (0.01, 1.0, 64)
+  assert (cfg.token_dim, cfg.code_dim, cfg.lr, cfg.batch, cfg.epochs) == (128, 32, 5e-4, 2048, 100)

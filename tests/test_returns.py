@@ -2,6 +2,9 @@
 
 import torch
 
+from gecode_warp.config import PPOConfig
+from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
+from gecode_warp.ppo.bodygen import BodyGenPPO
 from gecode_warp.ppo.returns import DesignReturns, control_gae
 
 
@@ -84,7 +87,7 @@ def test_two_short_episodes_of_one_world_in_one_rollout_are_both_kept():
 def test_single_stage_values_match_the_per_state_critic():
   """`_values` with one stage for all states (only its network runs) equals the all-stage path with that stage."""
   from gecode_warp.config import PPOConfig
-  from gecode_warp.env import STAGE_CONTROL, STAGE_TOPOLOGY, CoDesignEnv
+  from gecode_warp.env import STAGE_TOPOLOGY
   from gecode_warp.ppo.bodygen import BodyGenPPO
 
   env = CoDesignEnv("cheetah", 6)
@@ -107,7 +110,6 @@ def test_control_gae_never_reads_design_state_values():
   do not change when every design state's value is replaced by garbage: the control critic alone can value the
   rollout (`build_batch`)."""
   from gecode_warp.config import PPOConfig
-  from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
   from gecode_warp.ppo.bodygen import BodyGenPPO
 
   env = CoDesignEnv("cheetah", 6, seed=0)
@@ -136,7 +138,6 @@ def test_a_non_finite_physics_state_leaves_the_batch_finite():
   """Mid-rollout, every control world's state turns NaN: the env ends those episodes (reward 0, counted as
   non-finite), their NaN final observations are never bootstrapped, and the batch and the update stay finite."""
   from gecode_warp.config import PPOConfig
-  from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
   from gecode_warp.ppo.bodygen import BodyGenPPO
 
   env = CoDesignEnv("cheetah", 4, seed=5)
@@ -166,7 +167,7 @@ def test_old_log_probs_are_the_policy_as_the_update_starts():
   """Every batch's old log-probabilities are its actions' under the current policy and the just-updated normaliser
   (each PPO ratio starts at 1), also for design states sampled epochs before their episode ended."""
   from gecode_warp.config import PPOConfig
-  from gecode_warp.env import CoDesignEnv, EnvActions
+  from gecode_warp.env import EnvActions
   from gecode_warp.ppo.bodygen import BodyGenPPO
 
   env = CoDesignEnv("cheetah", 4, seed=2)
@@ -184,3 +185,56 @@ def test_old_log_probs_are_the_policy_as_the_update_starts():
     designs += int((b.stage[v] < 2).sum())
     ppo.update(b)
   assert designs > 0  # design states were among them
+
+
+ONE = torch.ones(1, dtype=torch.bool)
+
+
+def test_a_slot_rewritten_by_the_next_episode_is_not_ready():
+  """Spec 12.4.5: a design state trains on the Monte-Carlo return of *its own* episode. With one episode slot, the
+  next episode's first transition overwrites step 0 of a finished (ready, not yet handed out) episode: that
+  transition now belongs to a running episode and must not train on the finished one's return 5; step 1 (value 11)
+  still does."""
+  buf = DesignReturns(1, 2, {"x": ((), torch.float32)}, "cpu", episodes=1)
+  for step in range(2):
+    buf.record(torch.tensor([step]), ONE, {"x": torch.tensor([10.0 + step])})
+  buf.finish(ONE, torch.tensor([5.0]))
+  buf.record(torch.tensor([0]), ONE, {"x": torch.tensor([99.0])})  # the next episode starts in the same slot
+  data, target, valid = buf.take_ready()
+  assert valid.tolist() == [False, True]
+  assert data["x"][valid].tolist() == [11.0] and target[valid].tolist() == [5.0]
+
+
+def test_episode_slots_are_reused_round_robin():
+  """DesignReturns keeps up to `episodes` finished episodes of a world until they are handed out (spec 12.4.5: every
+  finished episode's design states train). Two slots: episodes A, B finish, are taken; then C and D both finish
+  before the next take, and both must be handed out (returns 3 and 4), not D over C."""
+  buf = DesignReturns(1, 1, {"x": ((), torch.float32)}, "cpu", episodes=2)
+  step = torch.tensor([0])
+  for ret in (1.0, 2.0):
+    buf.record(step, ONE, {"x": torch.tensor([ret])})
+    buf.finish(ONE, torch.tensor([ret]))
+  _, target, valid = buf.take_ready()
+  assert sorted(target[valid].tolist()) == [1.0, 2.0]
+  for ret in (3.0, 4.0):
+    buf.record(step, ONE, {"x": torch.tensor([ret])})
+    buf.finish(ONE, torch.tensor([ret]))
+  data, target, valid = buf.take_ready()
+  assert sorted(target[valid].tolist()) == [3.0, 4.0] and sorted(data["x"][valid].tolist()) == [3.0, 4.0]
+
+
+def test_a_finished_episode_waits_while_the_next_one_designs(cheetah_env):
+  """Spec 12.4.5 (design targets are the episode's Monte-Carlo return): a finished episode's 6 design states wait
+  on the device until the update hands them out, while the world's next episode already designs. Cheetah with one
+  control step (episodes of 6 design + 1 control transitions), a horizon of 4: rollout 1 records design steps 0-3;
+  rollout 2 steps 4, 5, the control step that ends the episode, and the next episode's step 0 -- all 6 of the
+  finished episode are then ready, none overwritten."""
+  env = cheetah_env(1, control_steps=1)
+  torch.manual_seed(0)
+  ppo = BodyGenPPO(env, PPOConfig(batch=4, minibatch=2, passes=1))
+  ppo.collect()
+  assert not ppo.design.ready.any()
+  ppo.collect()
+  assert ppo.store["done"][:, 0].tolist() == [False, False, True, False]
+  _, target, valid = ppo.design.take_ready()
+  assert valid.sum().item() == 6

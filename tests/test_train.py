@@ -1,5 +1,6 @@
 """A short CPU training run, its artefacts, exact resume and deterministic evaluation."""
 
+import copy
 import dataclasses
 import json
 import re
@@ -13,9 +14,15 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from gecode_warp import train
-from gecode_warp.config import PPOConfig, TrainConfig
+from gecode_warp import train as train_module
+from gecode_warp.config import GeCodeConfig, PPOConfig, TrainConfig
+from gecode_warp.env import CoDesignEnv
+from gecode_warp.export import export_mjcf
+from gecode_warp.morphogene.genes import MorphogeneConfig
+from gecode_warp.morphogene.rae import RAE, RAEConfig, save_encoder
 from gecode_warp.ppo.bodygen import BodyGenPPO
-from gecode_warp.train import CHECKPOINT, Trainer, main
+from gecode_warp.tasks import get_task
+from gecode_warp.train import CHECKPOINT, Trainer, main, make_learner, resolve
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = [
@@ -330,3 +337,98 @@ def test_evaluation_is_deterministic_and_exports_the_best_designs(tmp_path, shor
   assert len(set(first["returns"])) == 4  # distinct returns: the order below is a real check
   assert [r for r, _ in first["best"]] == sorted(first["returns"], reverse=True)[:2]
   assert all(xml.startswith("<mujoco") for _, xml in first["best"])
+
+
+def test_make_learner_passes_every_morphogene_setting(tmp_path, cheetah_env):
+  """GeCodeConfig (the CLI's --gecode.* flags, spec 13.6) reaches the learner's MorphogeneConfig field by field:
+  H_min 3 and N_top 2 stay apart (defaults 5 and 5 would hide a swap), temperature 2.5 is kept."""
+  env = cheetah_env(2)
+  path = save_encoder(tmp_path / "encoder.pt", RAE(env.num_limbs, RAEConfig()), RAEConfig(), "cheetah")
+  genes = GeCodeConfig(
+    encoder=str(path),
+    num_genes=4,
+    tau_sim=0.3,
+    lambda_hit=7.0,
+    eta=0.2,
+    min_hits=3,
+    top_n=2,
+    temperature=2.5,
+    window_steps=11,
+  )
+  cfg = resolve(
+    TrainConfig(
+      task="cheetah",
+      algo="gecode",
+      device="cpu",
+      num_worlds=2,
+      gecode=genes,
+      ppo=PPOConfig(batch=4, minibatch=2, passes=1),
+    )
+  )
+  ppo = make_learner(env, cfg)
+  expected = MorphogeneConfig(
+    num_genes=4, tau_sim=0.3, lambda_hit=7.0, eta=0.2, min_hits=3, top_n=2, temperature=2.5, window_steps=11
+  )
+  assert ppo.gene_cfg == expected
+
+
+def test_training_runs_at_least_the_requested_interactions(tmp_path, capsys):
+  """TrainConfig.interactions: total transitions to train for. An epoch is horizon x worlds = 2 x 2 = 4 transitions;
+  5 interactions need ceil(5 / 4) = 2 epochs (8 transitions), not 1 (4 < 5)."""
+  cfg = TrainConfig(
+    task="cheetah",
+    algo="bodygen",
+    device="cpu",
+    num_worlds=2,
+    interactions=5,
+    run_dir=str(tmp_path / "run"),
+    eval_every=0,
+    checkpoint_every=100,
+    ppo=PPOConfig(batch=4, minibatch=2, passes=1, cuda_graphs=False),
+  )
+  trainer = Trainer(cfg)
+  trainer.train()
+  assert trainer.epoch == 2 and trainer.interactions == 8
+
+
+def test_cpu_runs_default_to_16_worlds():
+  """TrainConfig.num_worlds: default 4096 on CUDA, 16 on CPU."""
+  assert resolve(TrainConfig(algo="bodygen", device="cpu")).num_worlds == 16
+
+
+class _ScriptedEpisodes(CoDesignEnv):
+  """A real env whose `step` reports scripted commits and episode ends (2 worlds, steps 0..8): world 0 commits at
+  steps 1 and 5 (after the attribute step: another design) and ends episodes at steps 2 (return 1) and 6 (return 2);
+  world 1 commits at 5 and ends at 7 (return 3). `snapshots` keeps the design at each of world 0's commits."""
+
+  def __init__(self, *args, **kwargs):
+    super().__init__(*args, **kwargs)
+    self.t, self.snapshots = 0, {}
+
+  def step(self, actions):
+    obs, reward, terminated, truncated, info = super().step(actions)
+    t, self.t = self.t, self.t + 1
+    if t in (1, 5):
+      self.snapshots[t] = copy.deepcopy(self.design)
+    info = dict(info)
+    info["design_committed"] = torch.tensor([t in (1, 5), t == 5])
+    info["episode_done"] = torch.tensor([t in (2, 6), t == 7])
+    info["episode_return"] = torch.tensor([{2: 1.0, 6: 2.0}.get(t, 0.0), 3.0 if t == 7 else 0.0])
+    return obs, reward, terminated, truncated, info
+
+
+def test_evaluation_keeps_each_worlds_first_episode(tmp_path, monkeypatch):
+  """Trainer.evaluate: deterministic episodes, one per world -- each world's first episode's return and the design
+  it committed, even when a world finishes a second episode before the others finish their first. World 0 returns
+  1 (not its second episode's 2) and exports the design of its first commit (step 1, not step 5)."""
+  short = dataclasses.replace(get_task("cheetah"), max_control_steps=3)  # an evaluation of at most 6 + 3 steps
+  monkeypatch.setattr(train_module, "get_task", lambda name: short)
+  trainer = Trainer(TrainConfig(task="cheetah", algo="bodygen", device="cpu", num_worlds=2, run_dir=str(tmp_path)))
+  made = []
+  monkeypatch.setattr(train_module, "CoDesignEnv", lambda *a, **k: made.append(_ScriptedEpisodes(*a, **k)) or made[-1])
+  result = trainer.evaluate(2, top=2)
+  assert result["returns"] == [1.0, 3.0]
+  env = made[0]
+  first, second = (export_mjcf(env.space, env.snapshots[t], 0) for t in (1, 5))
+  assert first != second
+  assert [r for r, _ in result["best"]] == [3.0, 1.0] and result["best"][1][1] == first
