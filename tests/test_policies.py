@@ -321,3 +321,20 @@ def test_a_block_is_pre_ln_single_head_attention_then_a_silu_mlp():
     expected = h + (hidden * torch.sigmoid(hidden)) @ block.mlp[2].weight.T + block.mlp[2].bias
     out = block(x, padding)
   torch.testing.assert_close(out[:, :2], expected[:, :2], rtol=1e-5, atol=1e-5)
+
+
+def test_tokens_are_the_input_projection_plus_the_path_index_embedding():
+  """[12.2, 4.5] each limb's token is Linear(row) + Emb(TopoPE path index) before the blocks; padded rows read 0."""
+  torch.manual_seed(0)
+  net = LimbTransformer(5, width=8, depth=1, mlp=16, num_index=10)
+  x = torch.randn(2, 3, 5)
+  index = torch.tensor([[0, 3, 7], [0, 9, 0]])
+  valid = torch.tensor([[True, True, True], [True, True, False]])
+  with torch.no_grad():
+    tokens = net.input(x) + net.index_embedding.weight[index]
+    expected = net.blocks[0](tokens, ~valid)
+    out = net(x, index, valid)
+    moved = net(x, torch.tensor([[0, 4, 7], [0, 9, 0]]), valid)
+  torch.testing.assert_close(out[valid], expected[valid])
+  assert (out[~valid] == 0).all()
+  assert not torch.allclose(moved[0], out[0])  # another path index of limb 1 gives other features
