@@ -232,3 +232,14 @@ def test_a_finished_episodes_last_state_is_valued_under_that_episodes_gene(cheet
   expected = s["reward"][t] + ppo.cfg.gamma * v_final
   target = batch.target[: 8 * 4].view(8, 4)[t] * ppo.control_scale.std.float()
   torch.testing.assert_close(target, expected, rtol=1e-5, atol=1e-4)
+
+
+def test_deterministic_evaluation_uses_the_most_probable_anchor(cheetah_env, learner):
+  """Deterministic evaluation conditions every world on the anchor of largest sampling probability p_i [13.5]."""
+  torch.manual_seed(0)
+  ppo = learner("gecode", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1))
+  ppo.pool.probs.copy_(torch.tensor([0.1, 0.2, 0.4, 0.2, 0.1]))
+  gene = ppo.eval_gene(3)
+  assert gene.shape == (3, ppo.pool.genes.shape[1])
+  assert torch.equal(gene, ppo.pool.genes[2].expand(3, -1))
+  assert not torch.equal(ppo.pool.genes[2], ppo.pool.genes[1])  # the anchors differ, so the choice shows

@@ -123,7 +123,7 @@ class GeCodePPO(BodyGenPPO):
     eligible = obs.limb_valid.sum(1) >= 2
     worlds = torch.argsort((~eligible).to(torch.int8), stable=True)[:max_robots]  # eligible robots first
     keep = eligible[worlds].float()
-    gene = self.pool.genes[self.pool.probs.argmax()].expand(worlds.shape[0], -1)
+    gene = self.eval_gene(worlds.shape[0])  # the most probable anchor
     valid = obs.limb_valid[worlds] & eligible[worlds, None]
     with torch.no_grad():
       cond = self.policy.ada[stage](gene, obs.limb_index[worlds])
