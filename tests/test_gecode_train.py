@@ -177,6 +177,13 @@ def test_the_proximity_bonus_goes_to_design_targets_not_to_the_pool():
   torch.testing.assert_close(d.target[:, 0], (returns + 1000.0)[:, None].expand(n, d.num_steps))
 
 
+@pytest.fixture
+def small_gecode(cheetah_env, learner):
+  """A GeCode learner (untrained encoder, default Morphogene settings) on 2 Cheetah worlds, 4-transition batch."""
+  torch.manual_seed(0)
+  return learner("gecode", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1))
+
+
 def _info(n, committed, done):
   return {
     "design_committed": torch.full((n,), committed),
@@ -186,23 +193,21 @@ def _info(n, committed, done):
   }
 
 
-def test_the_hit_rate_is_over_finished_episodes(cheetah_env, learner):
+def test_the_hit_rate_is_over_finished_episodes(small_gecode):
   """end_epoch's hit rate: hits among the episodes that finished in the epoch. One of two worlds finished (a hit); the
   other world's running episode also hit, but has not finished: the rate is 1 / 1, not 2 / 1."""
-  torch.manual_seed(0)
-  ppo = learner("gecode", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1))
+  ppo = small_gecode
   ep = ppo.episodes
   ep["done"][0] = torch.tensor([True, False])
   ep["hit"][0] = torch.tensor([True, True])
   assert ppo.end_epoch()["hit_rate"].item() == 1.0
 
 
-def test_a_finished_episode_reports_the_code_of_its_committed_design(cheetah_env, learner):
+def test_a_finished_episode_reports_the_code_of_its_committed_design(small_gecode):
   """Spec 13.5.2: record the final design's code z_ik for the Morphogene update. At the step an episode ends the env
   has already reset that world, so the code must be the one kept at its commit (7, ..., 7 here), not the code of
   the world's new initial design."""
-  torch.manual_seed(0)
-  ppo = learner("gecode", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1))
+  ppo = small_gecode
   ppo.code.fill_(7.0)
   ppo.after_step(0, _info(2, committed=False, done=True))
   assert (ppo.episodes["code"][0] == 7.0).all()
@@ -234,10 +239,9 @@ def test_a_finished_episodes_last_state_is_valued_under_that_episodes_gene(cheet
   torch.testing.assert_close(target, expected, rtol=1e-5, atol=1e-4)
 
 
-def test_deterministic_evaluation_uses_the_most_probable_anchor(cheetah_env, learner):
+def test_deterministic_evaluation_uses_the_most_probable_anchor(small_gecode):
   """Deterministic evaluation conditions every world on the anchor of largest sampling probability p_i [13.5]."""
-  torch.manual_seed(0)
-  ppo = learner("gecode", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1))
+  ppo = small_gecode
   ppo.pool.probs.copy_(torch.tensor([0.1, 0.2, 0.4, 0.2, 0.1]))
   gene = ppo.eval_gene(3)
   assert gene.shape == (3, ppo.pool.genes.shape[1])
