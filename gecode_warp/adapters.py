@@ -201,8 +201,11 @@ class GymVectorEnv(gym.vector.VectorEnv):
       raise ValueError(f"actions must be a dict of topology, attributes and control, got {keys}")
     arrays = {k: np.asarray(v) for k, v in actions.items()}
     topology = arrays["topology"]
-    if topology.dtype.kind not in "iuf" or not np.isin(topology, range(NUM_TOPOLOGY_CLASSES)).all():
-      raise ValueError(f"actions['topology'] must hold the classes 0, 1, 2, got {np.unique(topology)[:8]}")
+    if topology.dtype.kind not in "iuf":
+      raise ValueError(f"actions['topology'] must hold the classes 0, 1, 2, got dtype {topology.dtype}")
+    bad = topology[~np.isin(topology, range(NUM_TOPOLOGY_CLASSES))]
+    if bad.size:
+      raise ValueError(f"actions['topology'] must hold the classes 0, 1, 2, got {np.unique(bad)[:8]}")
     for key in ("attributes", "control"):
       if arrays[key].dtype.kind not in "iuf" or not np.isfinite(arrays[key]).all():
         raise ValueError(f"actions[{key!r}] must be finite reals, got {arrays[key].dtype} with non-finite values")

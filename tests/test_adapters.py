@@ -77,6 +77,12 @@ def test_gym_spaces_and_metadata(venv):
   assert act_space["attributes"].shape == (L, 5) and act_space["control"].shape == (L,)
   sample = venv.action_space.sample()
   assert sample["topology"].shape == (N, L) and sample["attributes"].shape == (N, L, 5)
+  # Cheetah: L = 14 slots at depths 0..3; attribute deltas in [-2, 2] (a period-4 fold reaches every latent), control
+  # in the motors' range [-1, 1] [6.5]
+  assert (obs_space["limb_depth"].low.min(), obs_space["limb_depth"].high.max()) == (0, 3)
+  assert (obs_space["slot_of_row"].low.min(), obs_space["slot_of_row"].high.max()) == (0, L - 1)
+  assert (act_space["attributes"].low.min(), act_space["attributes"].high.max()) == (-2.0, 2.0)
+  assert (act_space["control"].low.min(), act_space["control"].high.max()) == (-1.0, 1.0)
 
 
 def test_gym_reset_and_step_contract(venv):
@@ -158,6 +164,34 @@ def test_gym_same_step_autoreset_on_termination(venv):
   assert not infos.get("_final_obs", np.zeros(N, bool))[done].any()
 
 
+def test_gym_reset_seed_reseeds_the_reset_noise(venv):
+  """`reset(seed=s)` reseeds the execution-reset noise: the same seed gives the same noisy first control state, another
+  seed another one."""
+  states = []
+  for seed in (3, 3, 4):
+    venv.reset(seed=seed)
+    for _ in range(6):
+      obs, *_ = venv.step(_zero_gym_actions(venv))
+    assert (obs["stage"] == 2).all()
+    states.append(venv.env.qpos.clone())
+  assert torch.equal(states[0], states[1]) and not torch.equal(states[0], states[2])
+
+
+def test_gym_final_entries_only_for_finished_worlds(venv):
+  """When one world ends, `final_obs` holds its observation and None for the others, and `final_info` reports only
+  its return and length (0 elsewhere, masked out)."""
+  venv.reset(seed=1)
+  actions = _zero_gym_actions(venv)
+  for _ in range(7):  # 6 design steps and a control step: both worlds have a non-zero return
+    venv.step(actions)
+  venv.env.qpos[1, 1] = 2.5  # world 1 ends by the height bound
+  _, rewards, terminations, truncations, infos = venv.step(actions)
+  assert terminations.tolist() == [False, True] and not truncations.any()
+  assert infos["final_obs"][0] is None and infos["final_obs"][1]["stage"] == 2
+  assert infos["_final_info"].tolist() == [False, True]
+  assert infos["final_info"]["episode_return"][0] == 0.0 and infos["final_info"]["episode_length"].tolist() == [0, 8]
+
+
 def test_gym_truncation_sets_final_obs():
   venv = GymVectorEnv(CoDesignEnv(_cheetah(max_control_steps=3), N, "cpu"))
   venv.reset(seed=0)
@@ -196,6 +230,13 @@ def test_flat_action_layout():
     flat_to_env_actions(np.zeros((N, L * 7)), L)
 
 
+def _with(array, index, value):
+  """A copy of `array` with one entry set."""
+  out = array.copy()
+  out[index] = value
+  return out
+
+
 def test_gym_step_rejects_actions_outside_its_space(venv):
   venv.reset(seed=0)
   good = _zero_gym_actions(venv)
@@ -204,6 +245,9 @@ def test_gym_step_rejects_actions_outside_its_space(venv):
     ({**good, "topology": good["topology"] + 0.5}, "must hold the classes 0, 1, 2, got \\[0.5\\]"),
     ({**good, "control": np.full_like(good["control"], np.nan)}, "actions\\['control'\\] must be finite reals"),
     ({**good, "toplogy": good["topology"]}, "got \\['attributes', 'control', 'toplogy', 'topology'\\]"),
+    ({**good, "topology": _with(good["topology"], (1, 3), 5)}, "classes 0, 1, 2, got \\[5\\]"),  # one bad entry
+    ({**good, "control": _with(good["control"], (0, 2), np.nan)}, "actions\\['control'\\] must be finite reals"),
+    ({**good, "topology": good["topology"].astype(str)}, "classes 0, 1, 2, got dtype <U21"),
   ]
   for actions, message in cases:
     with pytest.raises(ValueError, match=message):
@@ -260,6 +304,19 @@ def test_rsl_action_columns_drive_the_env():
     if t == 0:  # the topology column of 1.0 added limbs in the design stage
       assert (extras["observations"]["limb_valid"].sum(1) > start_limbs).all()
   assert (extras["observations"]["stage"] == 2).all()
+
+
+def test_rsl_returned_observations_are_not_the_env_buffers():
+  """rsl_rl keeps the tensors it gets across steps: a step that changes the observation (every limb adds a child) must
+  leave the previously returned obs and groups as they were."""
+  env = RslRlVecEnv(CoDesignEnv("cheetah", 2))
+  obs, extras = env.get_observations()
+  kept_obs, kept_valid = obs.clone(), extras["observations"]["limb_valid"].clone()
+  grow = torch.zeros(2, env.num_limbs, 7)
+  grow[..., 6] = 1.0
+  new_obs, *_ = env.step(grow.flatten(1))
+  assert not torch.equal(new_obs, kept_obs)  # the step did change the observation
+  assert torch.equal(obs, kept_obs) and torch.equal(extras["observations"]["limb_valid"], kept_valid)
 
 
 def test_rsl_termination_dones():

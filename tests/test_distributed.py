@@ -1,5 +1,5 @@
 """Data-parallel training on CPU with gloo and two processes: identical networks, normalisers and
-anchors on every rank, and a checkpoint that resumes."""
+anchors on every rank, a checkpoint that resumes, and the collective helpers' arithmetic."""
 
 import os
 import socket
@@ -7,6 +7,8 @@ import socket
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
+
+from gecode_warp import distributed
 
 ARGS = [
   "--task",
@@ -34,7 +36,6 @@ def _worker(rank: int, port: int, argv: list[str], out: str) -> None:
 
   import warp as wp
 
-  from gecode_warp import distributed
   from gecode_warp.cli import parse_config
   from gecode_warp.config import TrainConfig
   from gecode_warp.train import CHECKPOINT, Trainer, _saved_config
@@ -67,11 +68,16 @@ def _worker(rank: int, port: int, argv: list[str], out: str) -> None:
   dist.destroy_process_group()
 
 
-def _run(argv, out):
+def _spawn(worker, *args):
+  """Run `worker(rank, port, *args)` on two ranks."""
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
-  mp.spawn(_worker, args=(port, argv, str(out)), nprocs=2, join=True)
+  mp.spawn(worker, args=(port, *args), nprocs=2, join=True)
+
+
+def _run(argv, out):
+  _spawn(_worker, argv, str(out))
   return [torch.load(out / f"rank{r}.pt") for r in range(2)]
 
 
@@ -129,3 +135,43 @@ def test_two_gecode_ranks_share_their_anchors(tmp_path):
   ]
   r0, r1 = _run(argv, tmp_path)
   assert torch.equal(r0["params"], r1["params"]) and torch.equal(r0["genes"], r1["genes"])
+
+
+def _collectives_worker(rank: int, port: int, out: str) -> None:
+  os.environ.update(
+    MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank)
+  )
+  assert distributed.setup("cpu") == "cpu" and distributed.world_size() == 2
+  used, unused = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2))
+  used.grad = torch.full((3,), float(rank + 1))  # ranks 0 and 1: gradients 1 and 2
+  distributed.average_gradients([used, unused])
+  net = torch.nn.Linear(2, 1)
+  with torch.no_grad():
+    net.weight.fill_(10.0 + rank)
+    net.bias.fill_(20.0 + rank)
+  distributed.broadcast_state(net)
+  result = {
+    "grad": used.grad.clone(),
+    "unused_grad": unused.grad.clone(),
+    "min": distributed.min_over_ranks(7 - 3 * rank, torch.device("cpu")),  # 7 and 4
+    "weight": net.weight.detach().clone(),
+    "bias": net.bias.detach().clone(),
+    "gathered": distributed.gather_cat(torch.tensor([[rank, 10 * rank]])),
+    "objects": distributed.gather_objects(f"rank{rank}"),
+    "sum": distributed.all_reduce_sum(torch.tensor([rank + 1.0])),
+  }
+  torch.save(result, os.path.join(out, f"rank{rank}.pt"))
+  dist.destroy_process_group()
+
+
+def test_collective_helpers_on_two_ranks(tmp_path):
+  """Gradients are averaged ((1 + 2) / 2 = 1.5; an unused parameter joins with 0), min_over_ranks is min(7, 4) = 4,
+  broadcast_state gives every rank rank 0's tensors, gathers go in rank order, all_reduce_sum sums (1 + 2 = 3)."""
+  _spawn(_collectives_worker, str(tmp_path))
+  for rank in range(2):
+    r = torch.load(tmp_path / f"rank{rank}.pt")
+    assert r["grad"].tolist() == [1.5] * 3 and r["unused_grad"].tolist() == [0.0, 0.0]
+    assert r["min"] == 4
+    assert r["weight"].tolist() == [[10.0, 10.0]] and r["bias"].tolist() == [20.0]
+    assert r["gathered"].tolist() == [[0, 0], [1, 10]] and r["objects"] == ["rank0", "rank1"]
+    assert r["sum"].tolist() == [3.0]

@@ -16,6 +16,7 @@ import gecode_warp
 from gecode_warp import TASK_NAMES, DesignSpace, get_task
 from gecode_warp.env import CoDesignEnv, EnvActions
 from gecode_warp.export import export_mjcf
+from gecode_warp.tasks import paper_variant
 
 
 def zeros(env, topology=None, attributes=None, control=None):
@@ -70,9 +71,47 @@ def test_golden_reset_observations(name):
   assert obs.limb_valid.sum(1).tolist() == [n0, n0]
   assert obs.limb_index[0, :n0].tolist() == list(range(n0))
   assert (obs.limb_obs[:, n0:] == 0).all() and (obs.stage == 0).all()
-  # topology-step observations show the 3D root at z = 0 (no lift) [6.4]
+  # topology-step observations show the 3D root at z = 0 (no lift), the planar torso at its z of 1.25 [6.4]
   obs, *_ = env.step(zeros(env))
-  assert obs.limb_obs[0, 0, env.spec.max_depth].item() == (0.0 if env.spec.family == "3d" else 0.0)
+  md = env.spec.max_depth
+  assert obs.limb_obs[0, 0, md].item() == 0.0 if env.spec.family == "3d" else obs.limb_obs[0, 0, md + 1].item() == 1.25
+
+
+PUSHER_ROOT_RESET = [1, 0, 0, 0] + [0.4, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0] + [0.0, 0.0, -0.4, 0, 0, 0] + [0] * 5
+
+
+def test_pusher_design_stage_cube_offset():
+  """[6.2], [6.4] Pusher's cube delta is the cube body origin (0, 0, 0) minus the root origin, computed from the
+  reference state: (0, 0, -0.4) in the reset observation (root lifted to 0.4), (0, 0, 0) after a topology step. The
+  paper's box-centre point (1.2, 0, 1.02) [11] #6 gives (1.2, 0, 0.62) and (1.2, 0, 1.02)."""
+  env = CoDesignEnv("pusher", 2)
+  obs = env.reset()
+  torch.testing.assert_close(
+    obs.limb_obs[:, 0], torch.tensor(PUSHER_ROOT_RESET).float().expand(2, -1), atol=1e-6, rtol=0
+  )
+  cube = slice(env.spec.max_depth + 11, env.spec.max_depth + 14)  # the cube delta of the root block [6.2]
+  obs, *_ = env.step(zeros(env))
+  assert obs.limb_obs[:, 0, cube].tolist() == [[0.0, 0.0, 0.0]] * 2
+  paper = CoDesignEnv(paper_variant(get_task("pusher")), 2)
+  obs = paper.reset()
+  torch.testing.assert_close(obs.limb_obs[:, 0, cube], torch.tensor([1.2, 0.0, 0.62]).expand(2, -1))
+  obs, *_ = paper.step(zeros(paper))
+  torch.testing.assert_close(obs.limb_obs[:, 0, cube], torch.tensor([1.2, 0.0, 1.02]).expand(2, -1))
+
+
+def test_auto_reset_observation_is_the_reset_observation():
+  """[2], [6.4] a finished world's next episode starts with the same stage-0 observation as `reset()`: Crawler's root
+  row shows the lift z = 0.4 there (and z = 0 after its first topology step), next to a world still in control."""
+  env = CoDesignEnv("crawler", 2, seed=4)
+  first = env.reset().clone()
+  to_control(env)
+  env.qpos[1, 2] = 2.5  # world 1 ends by the height bound
+  obs, _, terminated, *_ = env.step(zeros(env))
+  assert terminated.tolist() == [False, True] and obs.stage.tolist() == [2, 0]
+  torch.testing.assert_close(obs.limb_obs[1], first.limb_obs[1], atol=0, rtol=0)
+  assert obs.limb_obs[1, 0, 4].item() == pytest.approx(0.4)
+  obs, *_ = env.step(zeros(env))
+  assert obs.limb_obs[1, 0, 4].item() == 0.0
 
 
 @pytest.mark.parametrize("name", TASK_NAMES)
@@ -215,6 +254,18 @@ def test_bounds_truncation_and_isolation():
   assert env.stage.tolist() == [2, 0, 0, 0] and env.control_steps[0].item() == 1
 
 
+def test_termination_on_the_last_control_step_is_not_a_truncation(cheetah_env):
+  """[2], [12.4] an episode whose last allowed control step also meets the termination rule is terminated (its value
+  is not bootstrapped), not truncated."""
+  env = cheetah_env(2, control_steps=2)
+  to_control(env)
+  env.step(zeros(env))
+  env.qpos[1, 1] = 2.5  # world 1 ends by the height bound on its 2nd (last) control step
+  _, _, terminated, truncated, info = env.step(zeros(env))
+  assert terminated.tolist() == [False, True] and truncated.tolist() == [True, False]
+  assert info["episode_done"].all() and info["episode_length"].tolist() == [8, 8]
+
+
 def test_non_finite_state_terminates_only_its_world():
   env, twin = CoDesignEnv("walker-regular", 3, seed=7), CoDesignEnv("walker-regular", 3, seed=7)
   for e in (env, twin):
@@ -232,9 +283,11 @@ def test_non_finite_state_terminates_only_its_world():
   assert torch.isfinite(env.qpos).all() and env.stage[1].item() == 0
 
 
-def test_non_finite_control_terminates_only_its_world():
-  """A NaN motor command cannot be seen on the host without a sync: its world ends like a non-finite state."""
-  env, twin = CoDesignEnv("crawler", 3, seed=7), CoDesignEnv("crawler", 3, seed=7)
+@pytest.mark.parametrize("task", ["crawler", "swimmer"])
+def test_non_finite_control_terminates_only_its_world(task):
+  """A NaN motor command cannot be seen on the host without a sync: its world ends like a non-finite state (reward 0),
+  also in Swimmer, whose termination rule checks nothing else [8.7]."""
+  env, twin = CoDesignEnv(task, 3, seed=7), CoDesignEnv(task, 3, seed=7)
   for e in (env, twin):
     e.reset()
     to_control(e)
@@ -286,35 +339,51 @@ def test_terraincrosser_starts_clear_of_the_ground():
   assert (lift > 0.04).all() and torch.allclose(lift / 0.05, (lift / 0.05).round(), atol=0.2)
 
 
+def test_terraincrosser_lift_is_the_first_clear_multiple_of_005():
+  """[8.5] raise z by 0.05 while a ground contact exists. Torso offset z -0.5 and leg offset z -0.425 put the foot
+  bottom at 1.25 - 0.5 - 0.425 - 0.05 = 0.275, 0.225 below the platform top (0.5): 4 raises leave it 0.025 deep, 5
+  raises 0.025 clear (the summed margin is 0.001 and the noise +-0.005), so the root rises by 0.25 + noise."""
+  env = CoDesignEnv("terraincrosser", 3, seed=9)
+  env.reset()
+  attrs = torch.zeros(3, env.num_limbs, 5)
+  attrs[:, 0, 1] = -1.0 - env.space.initial_latent[0, 1].item()  # torso offset z -> -0.5
+  leg_latent = 2 / math.pi * math.asin(2 * -0.425)  # offset bounds [-0.5, 0.5]: n = 2 v, p = (2/pi) asin(n) [5.2]
+  attrs[:, 1, 1] = leg_latent - env.space.initial_latent[1, 1].item()
+  to_control(env, zeros(env, attributes=attrs))
+  lift = env.qpos[:, 1] - 1.25
+  assert ((lift - 0.25).abs() <= 0.005 + 1e-5).all(), lift.tolist()
+
+
 def test_only_solver_contacts_on_the_ground_flag_a_world_for_lifting():
   """The raise-until-clear loop counts a contact only if it has the solver (CONSTRAINT) bit, touches a ground geom,
   lies below nacon and belongs to a masked world; each world is counted once."""
   kernel = make_ground_contact_kernel((0, 1))  # ground geoms 0 and 1
   ints = lambda values: wp.array(values, dtype=int, device="cpu")  # noqa: E731
-  touching, count = ints([0, 0, 0, 0]), ints([0])
+  touching, count = ints([0, 0, 0, 0, 0]), ints([0])
   contacts = [  # (world, geoms, type bits)
     (0, (0, 5), 0),  # filtered out: no CONSTRAINT bit
-    (1, (6, 1), 1),
+    (1, (6, 1), 1),  # the last ground geom, second slot
     (1, (0, 7), 3),  # world 1 again: counted once
     (2, (5, 6), 1),  # no ground geom
     (3, (0, 4), 1),  # world 3 is not masked
+    (4, (1, 5), 1),  # the last ground geom, first slot
     (2, (0, 4), 1),  # past nacon
   ]
   wp.launch(
     kernel,
     dim=len(contacts),
     inputs=[
-      ints([5]),
+      ints([6]),
       wp.array([c[1] for c in contacts], dtype=wp.vec2i, device="cpu"),
       ints([c[0] for c in contacts]),
       ints([c[2] for c in contacts]),
-      ints([1, 1, 1, 0]),
+      ints([1, 1, 1, 0, 1]),
     ],
     outputs=[touching, count],
     device="cpu",
   )
-  assert touching.numpy().tolist() == [0, 1, 0, 0]
-  assert count.numpy().tolist() == [1]
+  assert touching.numpy().tolist() == [0, 1, 0, 0, 1]
+  assert count.numpy().tolist() == [2]
 
 
 def test_bad_actions_raise():
@@ -401,3 +470,21 @@ def test_physics_overflow_is_reported_per_world():
     seen[njmax] = flagged
   assert seen[2].all()
   assert not seen[None].any()
+
+
+def test_physics_overflow_is_cleared_for_a_new_episode():
+  """info["physics_overflow"] is the bitmask of the world's own episode: after a world ends and auto-resets, its next
+  (design) steps report 0 while a world still in control keeps its flags (njmax = 2 overflows on floor contacts)."""
+  env = CoDesignEnv("crawler", 2, njmax=2)
+  env.reset()
+  a = zeros(env, control=torch.ones(2, env.num_limbs))
+  for _ in range(30):
+    *_, info = env.step(a)
+    if (info["physics_overflow"] != 0).all() and (env.stage == 2).all():
+      break
+  assert (info["physics_overflow"] != 0).all()
+  env.qpos[1, 2] = 2.5  # world 1 ends by the height bound
+  _, _, terminated, *_ = env.step(a)
+  assert terminated.tolist() == [False, True]
+  *_, info = env.step(a)
+  assert env.stage.tolist() == [2, 0] and info["physics_overflow"][0] != 0 and info["physics_overflow"][1] == 0

@@ -7,7 +7,13 @@ What this pins (`shared/spec/benchmark.md`; every expected value is recomputed h
   TerrainCrosser's trunc-based phase phi = x/3.2 - trunc(x/3.2); Stepper's column 4 is the height above the stairs
   of [9.2], not the absolute z.
 * [8] terminations on the post-step state: planar z outside (0.7, 2.0) and |theta| >= the pitch bound (both signs);
-  3D tilt = arccos(R_zz), R_zz = 1 - 2(qx^2 + qy^2), so a pure yaw never terminates.
+  3D tilt = arccos(R_zz), R_zz = 1 - 2(qx^2 + qy^2), so a pure yaw never terminates. The reward kernel, launched on
+  hand-made states, ends an episode exactly on each bound (alive only while every inequality holds strictly), and
+  Stepper's code and paper variants differ at exactly 90 degrees of tilt and above the stairs [11] #2.
+* [8.7] Swimmer's control cost, 1e-4 times the mean squared command of the non-root actuators; [9.2] the ray
+  height and its snap of tiny negatives to 0.
+* [6.1], [6.4] the depth one-hot reaches the deepest level; the attribute step's observation (stage 1) shows the
+  rebuilt body at its reference configuration.
 * [8.1] Crawler's execution reset: U(-0.1, 0.1) on every active qpos (quaternion included) and qvel coordinate, then
   root z := 0.4; absent limbs' coordinates stay 0.
 * [2] the running episode return of a world is its own sum of rewards, whatever other worlds do; design-stage worlds
@@ -17,11 +23,15 @@ What this pins (`shared/spec/benchmark.md`; every expected value is recomputed h
 
 import math
 
+import numpy as np
 import pytest
 import torch
+import warp as wp
+from gecode_warp.kernels.env_terms import RootLayout, height_from_rays, make_reward_kernel
 from test_env import to_control, zeros
 
 from gecode_warp.env import CoDesignEnv
+from gecode_warp.tasks import TaskSpec, get_task, paper_variant
 
 VEL_CLIP = 10.0  # [6.2]
 K = {"crawler": 13, "pusher": 17, "cheetah": 5, "terraincrosser": 6, "swimmer": 4}  # k of [6.2]
@@ -313,3 +323,143 @@ def test_swimmer_medium(envs):
   wopt = env.sim.model.opt  # the model the worlds step
   assert wopt.density.numpy().tolist() == [4000.0]
   assert wopt.viscosity.numpy().tolist() == pytest.approx([0.1], rel=1e-6)
+
+
+def _reward_kernel_run(task, qpos, h_ground=None, action=None, num_limbs=None, x_before=None):
+  """Launch the task's reward/termination kernel on hand-made post-step states (N worlds, control stage)."""
+  spec = task if isinstance(task, TaskSpec) else get_task(task)
+  qpos = np.asarray(qpos, np.float32)
+  n = qpos.shape[0]
+  f32 = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")  # noqa: E731
+  i32 = lambda a: wp.array(np.asarray(a, np.int32), dtype=int, device="cpu")  # noqa: E731
+  action = np.zeros((n, 3), np.float32) if action is None else np.asarray(action, np.float32)
+  reward, terminated = wp.zeros(n, dtype=float, device="cpu"), wp.zeros(n, dtype=int, device="cpu")
+  wp.launch(
+    make_reward_kernel(spec, RootLayout()),
+    dim=n,
+    inputs=[
+      i32(np.ones(n)),
+      f32(qpos[:, 0] if x_before is None else x_before),
+      f32(np.zeros((n, 2))),
+      f32(qpos),
+      f32(np.zeros((n, qpos.shape[1]))),
+      f32(np.zeros((n, qpos.shape[1]))),
+      f32(np.zeros(n) if h_ground is None else h_ground),
+      f32(action),
+      i32(np.full(n, action.shape[1]) if num_limbs is None else num_limbs),
+    ],
+    outputs=[reward, terminated],
+    device="cpu",
+  )
+  return reward.numpy(), terminated.numpy()
+
+
+def test_planar_bounds_are_strict_at_their_exact_values():
+  """[8] alive only while every inequality holds strictly: Cheetah alive iff 0.7 < z < 2.0 and |theta| < 20 deg, so
+  z = 0.7, z = 2.0 and theta = +-20 deg (exactly) all terminate; just inside each bound does not."""
+  bound = math.radians(20.0)
+  rows = [  # x, z, theta, hinge
+    (0.0, 0.7, 0.0, 0.0),
+    (0.0, 0.701, 0.0, 0.0),
+    (0.0, 2.0, 0.0, 0.0),
+    (0.0, 1.999, 0.0, 0.0),
+    (0.0, 1.25, bound, 0.0),
+    (0.0, 1.25, -bound, 0.0),
+    (0.0, 1.25, bound - 1e-3, 0.0),
+    (0.0, 1.25, -(bound - 1e-3), 0.0),
+  ]
+  _, terminated = _reward_kernel_run("cheetah", rows)
+  assert terminated.tolist() == [1, 0, 1, 0, 1, 1, 0, 0]
+
+
+def test_3d_height_bounds_are_strict_at_their_exact_values():
+  """[8.1] Crawler alive iff 0 < z < 2.0: z = 0 and z = 2.0 exactly terminate, z = 0.001 and 1.999 do not."""
+  rows = [[0.0, 0.0, z, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0] for z in (0.0, 0.001, 2.0, 1.999)]
+  _, terminated = _reward_kernel_run("crawler", rows)
+  assert terminated.tolist() == [1, 0, 1, 0]
+
+
+def test_stepper_tilt_of_exactly_90_degrees_code_and_paper():
+  """[11] #2: Stepper's code ends at tilt >= 90 deg, the paper at tilt > 90 deg and at a height above the local
+  ground outside (0, 2). The quaternion (1, 1, 0, 0) (not normalised) is a tilt of exactly 90 deg:
+  R_zz = 1 - 2 (1 + 0) / 2 = 0 for the normalised quaternion [8]."""
+  tilted = [0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]
+  upright_high = [0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+  rows = [tilted, upright_high, upright_high]
+  h_ground = [1.0, 2.5, 0.5]  # height above the stairs; the absolute z of every row is 1.0
+  _, code = _reward_kernel_run("stepper", rows, h_ground=h_ground)
+  _, paper = _reward_kernel_run(paper_variant(get_task("stepper")), rows, h_ground=h_ground)
+  assert code.tolist() == [1, 0, 0]  # no upper bound in the code
+  assert paper.tolist() == [0, 1, 0]  # exactly 90 deg is alive; 2.5 above the ground is not
+
+
+def test_swimmer_reward_has_the_control_cost():
+  """[8.7] Swimmer: r = dx/dt - 1e-4 * mean over the N - 1 actuators of a^2 (raw actions), dt = 0.04. With dx = 0.02
+  and actions (root 5.0, 1.0, -3.0) on 3 bodies: 0.02 / 0.04 - 1e-4 * (1 + 9) / 2 = 0.5 - 0.0005 = 0.4995."""
+  rows = [[0.02, 0.0, 0.0, 0.0, 0.0]]
+  reward, terminated = _reward_kernel_run("swimmer", rows, action=[[5.0, 1.0, -3.0]], x_before=[0.0])
+  assert terminated.tolist() == [0]
+  assert reward[0] == pytest.approx(0.4995, abs=1e-6)
+
+
+def test_ray_heights_snap_only_tiny_negatives():
+  """[9.2] height = ray distance - 10 (the ray starts 10 m above the root); 0 when nothing is hit (distance -1);
+  values in (-1e-6, 0) are set to 0, -1.9e-6 is kept."""
+  ulp = np.float32(10.0) - np.nextafter(np.float32(10.0), np.float32(0.0))  # 9.5e-7
+  dist = np.array([[10.0 - ulp], [10.0 - 2 * ulp], [-1.0], [12.5], [10.0]], np.float32)
+  h = wp.zeros(5, dtype=float, device="cpu")
+  wp.launch(height_from_rays, dim=5, inputs=[wp.array(dist, dtype=float, device="cpu")], outputs=[h], device="cpu")
+  assert h.numpy().tolist() == pytest.approx([0.0, -2 * float(ulp), 0.0, 2.5, 0.0], abs=1e-9)
+  assert h.numpy()[1] < -1e-6
+
+
+def test_attribute_stage_observation_is_the_reference_configuration():
+  """[2], [6.4] the observation after the 5th topology step has stage flag 1 and shows the rebuilt model at its
+  reference configuration with zero velocities: Cheetah root block (theta, z, ...) = (0, 1.25, 0, 0, 0), Crawler root
+  block z = 0, quaternion (1, 0, 0, 0), zero velocities; limb rows 0."""
+  for task, root in (("cheetah", [0.0, 1.25, 0.0, 0.0, 0.0]), ("crawler", [0.0, 1.0] + [0.0] * 11)):
+    env = CoDesignEnv(task, 2, seed=0)
+    env.reset()
+    for _ in range(5):
+      obs, *_ = env.step(zeros(env))
+    assert (obs.stage == 1).all()
+    md, k = env.spec.max_depth, env.spec.sim_obs_dim
+    torch.testing.assert_close(obs.limb_obs[:, 0, md : md + k], torch.tensor(root).expand(2, -1), atol=0, rtol=0)
+    assert (obs.limb_obs[:, 1 : len(env.spec.initial), md : md + k] == 0).all()
+
+
+def test_swimmer_velocity_columns_are_clipped():
+  """[6.2] every velocity entry is clipped to [-10, 10], Swimmer's too: root (psi, psi', y', x') and limb
+  (q, q', 0, 0) rows, for speeds of +30 (world 0) and -30 (world 1) on every dof (the observation of that state)."""
+  env = CoDesignEnv("swimmer", 2, seed=2)
+  env.reset()
+  grow = torch.ones(2, env.num_limbs, dtype=torch.int64)
+  to_control(env, zeros(env, topology=grow))
+  env.qvel[0], env.qvel[1] = 30.0, -30.0
+  env._observe()  # the observation of the current state
+  obs, md = env.obs, env.spec.max_depth
+  for w, clip in ((0, 10.0), (1, -10.0)):
+    n = int(obs.limb_valid[w].sum())
+    assert n > 2
+    assert obs.limb_obs[w, 0, md + 1 : md + 4].tolist() == [clip] * 3
+    assert obs.limb_obs[w, 1:n, md + 1].tolist() == [clip] * (n - 1)
+
+
+def test_depth_one_hot_reaches_the_deepest_level():
+  """[6.1] the depth one-hot has max_depth columns and the deepest bodies use the last one: Crawler after two
+  always-add topology steps has 17 bodies [4.6], by depth 1 root, 4 legs, 8 depth-2 and 4 depth-3 bodies."""
+  env = CoDesignEnv("crawler", 2, seed=0)
+  env.reset()
+  grow = torch.ones(2, env.num_limbs, dtype=torch.int64)
+  for _ in range(2):
+    obs, *_ = env.step(zeros(env, topology=grow))
+  md = env.spec.max_depth
+  for w in range(2):
+    n = int(obs.limb_valid[w].sum())
+    assert n == 17
+    one_hot = obs.limb_obs[w, :n, :md]
+    assert (one_hot.sum(1) == 1).all()
+    assert one_hot.sum(0).tolist() == [1.0, 4.0, 8.0, 4.0]
+    names = [env.space.tree.names[int(s)] for s in obs.slot_of_row[w, :n]]
+    for r, name in enumerate(names):
+      assert int(one_hot[r].argmax()) == (0 if name == "0" else len(name))

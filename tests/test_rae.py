@@ -80,6 +80,8 @@ def test_dataset_classes_codes_and_distances():
   np.testing.assert_array_equal(data.distances.lookup(ids, ids).numpy(), full)
   table = TreeDistanceTable(data.class_codes)
   np.testing.assert_array_equal(table.lookup(ids[:3], ids[1:]).numpy(), full[:3, 1:])
+  with pytest.raises(ValueError, match="size must be >= 2 designs, got 1"):  # the losses draw pairs
+    MorphologyDataset(space, 1, torch.Generator().manual_seed(0))
 
 
 # ---------------------------------------------------------------------------------------- losses

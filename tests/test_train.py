@@ -226,8 +226,9 @@ def test_finished_runs_and_foreign_files_are_usage_errors(tmp_path, capsys):
   run = tmp_path / "run"
   main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "0"])
   before = (run / CHECKPOINT).read_bytes()
-  other = tmp_path / "other.pt"
+  other, tensor = tmp_path / "other.pt", tmp_path / "tensor.pt"
   torch.save({"weights": torch.zeros(2)}, other)
+  torch.save(torch.zeros(2), tensor)  # not a dict: it lacks every key
   crawler_encoder = tmp_path / "crawler_encoder.pt"
   torch.save({"task": "crawler", "num_slots": 29, "config": {}, "encoder": {}}, crawler_encoder)
   # --interactions: a run the checks let through would end after one epoch
@@ -240,6 +241,11 @@ def test_finished_runs_and_foreign_files_are_usage_errors(tmp_path, capsys):
     (["--resume", str(run)], f"the run in {run} has done 60 of its 60 interactions: pass --interactions above 60"),
     (["--eval", str(run / "config.json")], f"{run / 'config.json'} is not a readable checkpoint"),
     (["--eval", str(other)], f"{other} is not a gecode_warp training checkpoint: it lacks config, epoch, interactions"),
+    (
+      ["--eval", str(tensor)],
+      f"{tensor} is not a gecode_warp training checkpoint: it lacks config, epoch, interactions",
+    ),
+    (["--eval", str(tmp_path)], f"no checkpoint at {tmp_path}"),  # a directory is no checkpoint file
     (new_run + [str(run / CHECKPOINT)], f"{run / CHECKPOINT} is not an RAE encoder file"),
     (new_run + [str(crawler_encoder)], f"the encoder {crawler_encoder} was trained on 'crawler', this run trains"),
   ]:

@@ -94,6 +94,8 @@ def test_canonical_code_checks_the_design():
   active[0] = True
   active[3] = False
   assert canonical_code(tree.parent, tree.children, active) == LONE_ROOT
+  with pytest.raises(ValueError, match="exactly one root, got 2"):  # two parentless slots are no tree
+    canonical_code(np.array([-1, 0, -1]), np.array([[1, -1], [-1, -1], [-1, -1]]), np.ones(3, dtype=bool))
 
 
 def test_walker_hard_mirrored_legs_share_a_class():
