@@ -125,6 +125,18 @@ def test_absent_slots_add_no_offset():
   assert (geom.body_pos[:, slot["111"]] == 0).all()
 
 
+def test_geometry_masses_use_the_tasks_density():
+  """Spec [3.3]: MuJoCo's capsule mass with the task's density, Crawler's 5.0 (spec: robot geom defaults, density 5.0):
+  m = 5 pi r^2 (2 h + 4 r / 3) for radius r and half-length h; the root sphere (h = 0) 5 * 4/3 pi r^3."""
+  space = DesignSpace("crawler")
+  state = space.random(8, torch.Generator().manual_seed(4))
+  geom = body_geometry(space, state.slot_active, space.decode(state))
+  r, h = geom.geom_size[..., 0], geom.geom_size[..., 1]
+  expected = 5.0 * math.pi * r**2 * (2.0 * h + 4.0 * r / 3.0)
+  p = state.slot_active
+  torch.testing.assert_close(geom.mass[p], expected[p], rtol=1e-9, atol=0)
+
+
 def test_root_frames_per_family():
   """[6.4, 7.1-7.3] the 3D root frame and the Swimmer root frame are at the origin, the planar torso frame at
   (0, 0, 1.25); the 3D root's offset latents move but the offset stays ignored (e_0 = s_0), so the legs still attach

@@ -1,6 +1,7 @@
 """The vectorised co-design env: golden observations, rewards, terminations, resets, parity."""
 
 import math
+import re
 import subprocess
 import sys
 
@@ -16,6 +17,7 @@ import gecode_warp
 from gecode_warp import TASK_NAMES, DesignSpace, get_task
 from gecode_warp.env import CoDesignEnv, EnvActions
 from gecode_warp.export import export_mjcf
+from gecode_warp.graphs import DeviceLoop
 from gecode_warp.tasks import paper_variant
 
 
@@ -352,6 +354,31 @@ def test_terraincrosser_lift_is_the_first_clear_multiple_of_005():
   to_control(env, zeros(env, attributes=attrs))
   lift = env.qpos[:, 1] - 1.25
   assert ((lift - 0.25).abs() <= 0.005 + 1e-5).all(), lift.tolist()
+
+
+@pytest.mark.parametrize(
+  ("condition", "described"),
+  [
+    (torch.ones(1, dtype=torch.int64), "torch.int64 [1]"),
+    (torch.ones(2, dtype=torch.int32), "torch.int32 [2]"),
+    (torch.ones(0, dtype=torch.int32), "torch.int32 [0]"),
+  ],
+)
+def test_device_loop_takes_a_one_element_int32_condition(condition, described):
+  with pytest.raises(ValueError, match=re.escape(f"condition must be a one-element int32 tensor, got {described}")):
+    DeviceLoop(condition, lambda: None)
+
+
+def test_device_loop_runs_its_body_while_the_condition_is_non_zero():
+  wp.init()  # when this test runs alone, no env has initialised Warp
+  condition, runs = torch.tensor([3], dtype=torch.int32), []
+
+  def body():
+    runs.append(int(condition[0]))
+    condition.sub_(1)
+
+  DeviceLoop(condition, body).run()
+  assert runs == [3, 2, 1] and int(condition[0]) == 0
 
 
 def test_only_solver_contacts_on_the_ground_flag_a_world_for_lifting():

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -255,6 +256,61 @@ def test_cli_end_to_end(tmp_path, capsys):
   assert 0.0 <= metrics["eval"]["topology_1nn"] <= 1.0
   encoder = load_encoder(out / "encoder.pt")
   assert encoder.task == "glider-regular" and not encoder.config.use_tree_loss
+
+
+TINY_ARGV = ["--task", "cheetah", "--epochs", "1", "--dataset-size", "64", "--batch", "32", "--device", "cpu"]
+TINY_ARGV += ["--eval-size", "16", "--spearman-pairs", "10"]
+
+
+def test_cli_writes_to_runs_rae_task_and_a_rerun_reproduces_it(tmp_path, capsys, monkeypatch):
+  """README / --out help: the default output is runs/rae/<task> (made with its parents); running the same command
+  again writes into it, and with the same seed (model init, data, batches, triplets) trains the same encoder. The held
+  out set is --eval-size designs, the Spearman correlation draws --spearman-pairs pairs, and metrics.json keeps the
+  whole run config (the run's own fields too), the training time and the numbers of the log line."""
+  monkeypatch.chdir(tmp_path)
+  sizes, pairs = [], []
+  real_dataset, real_evaluate = rae_cli.MorphologyDataset, rae_cli.evaluate_rae
+
+  def dataset_spy(space, size, generator):
+    sizes.append(size)
+    return real_dataset(space, size, generator)
+
+  def evaluate_spy(model, data, cfg, generator, **kwargs):
+    pairs.append(kwargs.get("pairs"))
+    return real_evaluate(model, data, cfg, generator, **kwargs)
+
+  monkeypatch.setattr(rae_cli, "MorphologyDataset", dataset_spy)
+  monkeypatch.setattr(rae_cli, "evaluate_rae", evaluate_spy)
+  first = rae_cli.main(TINY_ARGV)
+  log = capsys.readouterr().out
+  out = tmp_path / "runs" / "rae" / "cheetah"
+  assert (out / "encoder.pt").is_file() and (out / "metrics.json").is_file()
+  assert json.loads((out / "metrics.json").read_text()) == first
+  assert (sizes, pairs) == ([16], [10])
+  config = first["config"]
+  assert (config["task"], config["eval_size"], config["spearman_pairs"], config["seed"]) == ("cheetah", 16, 10, 0)
+  assert (config["out"], config["epochs"], config["dataset_size"]) == (None, 1, 64)
+  assert first["train_seconds"] > 0.0
+  ev = first["eval"]
+  assert (
+    f"1-NN {ev['topology_1nn']:.3f} | Spearman {ev['spearman']:.3f} -> {Path('runs/rae/cheetah/encoder.pt')}" in log
+  )
+  weights = load_encoder(out / "encoder.pt").state_dict()
+  second = rae_cli.main(TINY_ARGV)  # into the directory the first run made
+  strip = lambda history: [{k: v for k, v in h.items() if k != "seconds"} for h in history]  # noqa: E731
+  assert strip(second["history"]) == strip(first["history"]) and second["eval"] == first["eval"]
+  again = load_encoder(out / "encoder.pt").state_dict()
+  assert all(torch.equal(again[k], weights[k]) for k in weights)
+
+
+def test_cli_help_is_the_modules_description(capsys):
+  """`python -m gecode_warp.rae --help` describes the command (its module docstring, with the ablation flags), not
+  the run config's one-line docstring."""
+  with pytest.raises(SystemExit):
+    rae_cli.main(["--help"])
+  out = " ".join(capsys.readouterr().out.split())
+  assert out.startswith("usage: python -m gecode_warp.rae [-h]")
+  assert "Ablations: `--no-use-topo-loss`, `--no-use-tree-loss`." in out
 
 
 def test_cli_checks_its_output_directory_before_training(tmp_path, capsys):

@@ -16,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from gecode_warp import train
 from gecode_warp import train as train_module
 from gecode_warp.config import GeCodeConfig, PPOConfig, TrainConfig
+from gecode_warp.devices import simulation_device
 from gecode_warp.env import CoDesignEnv
 from gecode_warp.export import export_mjcf
 from gecode_warp.morphogene.genes import MorphogeneConfig
@@ -192,6 +193,13 @@ def test_tensorboard_scalars_are_the_log_lines_values(tmp_path, capsys, short_ch
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error of a machine without CUDA")
+@pytest.mark.parametrize("name", ["cpu", "cpu:0", torch.device("cpu", 0)])
+def test_the_cpu_is_one_device(name):
+  """devices.simulation_device: "cpu:0" is the same device as "cpu", and tensors made on it say "cpu"."""
+  device = simulation_device(name)
+  assert device == torch.device("cpu") and str(device) == "cpu"
+
+
 def test_cuda_without_a_gpu_is_a_usage_error(capsys):
   with pytest.raises(SystemExit):
     main(ARGS + ["--device", "cuda"])
