@@ -30,13 +30,19 @@ def _fake_run(path: Path, cfg: dict, scalars: dict, start: float, genes: list | 
   return path
 
 
-def _table(*args) -> subprocess.CompletedProcess:
+def run_table(*args) -> subprocess.CompletedProcess:
+  """`python bench/codesign_table.py *args`, its output captured."""
   return subprocess.run(
     [sys.executable, str(ROOT / "bench" / "codesign_table.py"), *map(str, args)],
     capture_output=True,
     text=True,
     check=False,
   )
+
+
+def table_cells(markdown: str) -> list[list[str]]:
+  """The stripped cells of each line of a markdown table."""
+  return [[c.strip() for c in line.strip("|").split("|")] for line in markdown.splitlines()]
 
 
 def test_codesign_table_arithmetic(tmp_path):
@@ -59,10 +65,9 @@ def test_codesign_table_arithmetic(tmp_path):
   full = _fake_run(tmp_path / "full", cfg, scalars, 1000.0, alive)
   one = _fake_run(tmp_path / "one", {**cfg, "algo": "bodygen"}, {"perf/steps_per_s": [(64, 123.0, 1006.0)]}, 1000.0)
   empty = _fake_run(tmp_path / "empty", {**cfg, "algo": "bodygen"}, {}, 1000.0)
-  result = _table(full, one, empty, "--at", "0.5", "0.9", "--last", "3")
+  result = run_table(full, one, empty, "--at", "0.5", "0.9", "--last", "3")
   assert result.returncode == 0, result.stderr
-  lines = result.stdout.splitlines()
-  cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+  cells = table_cells(result.stdout)
   head = ["run", "algo", "task", "worlds", "device", "seed", "epochs", "env steps", "wall s", "train steps/s"]
   head += ["return at 50%", "return at 90%", "return, last 3", "limbs, last 3", "eval return", "live anchors"]
   assert cells[0] == head
@@ -83,5 +88,5 @@ def test_codesign_table_arithmetic(tmp_path):
 )
 def test_codesign_table_usage_errors(tmp_path, argv, message):
   (tmp_path / "config.json").write_text("{}")
-  result = _table(tmp_path, *argv)
+  result = run_table(tmp_path, *argv)
   assert result.returncode == 2 and message in result.stderr

@@ -28,10 +28,15 @@ ARGS = [
 ]
 
 
-def _worker(rank: int, port: int, argv: list[str], out: str) -> None:
+def _join(rank: int, port: int) -> None:
+  """The torchrun environment of `rank` of 2 on this host."""
   os.environ.update(
     MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank)
   )
+
+
+def _worker(rank: int, port: int, argv: list[str], out: str) -> None:
+  _join(rank, port)
   import dataclasses
 
   import warp as wp
@@ -138,9 +143,7 @@ def test_two_gecode_ranks_share_their_anchors(tmp_path):
 
 
 def _collectives_worker(rank: int, port: int, out: str) -> None:
-  os.environ.update(
-    MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE="2", RANK=str(rank), LOCAL_RANK=str(rank)
-  )
+  _join(rank, port)
   assert distributed.setup("cpu") == "cpu" and distributed.world_size() == 2
   used, unused = torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2))
   used.grad = torch.full((3,), float(rank + 1))  # ranks 0 and 1: gradients 1 and 2

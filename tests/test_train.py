@@ -5,13 +5,12 @@ import dataclasses
 import json
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from test_codesign_table import run_table, table_cells
 
 from gecode_warp import train
 from gecode_warp import train as train_module
@@ -79,13 +78,9 @@ def test_training_run_writes_artefacts_and_resumes_exactly(tmp_path, capsys):
   assert "epoch     4" in out and "steps/s" in out and "return" in out
   assert json.loads((straight / "config.json").read_text())["task"] == "cheetah"
   assert any(p.name.startswith("events.out.tfevents") for p in straight.iterdir())
-  table = subprocess.run(
-    [sys.executable, str(ROOT / "bench" / "codesign_table.py"), str(straight), "--at", "0.5"],
-    capture_output=True,
-    text=True,
-    check=True,
-  ).stdout
-  cells = [c.strip() for c in table.splitlines()[2].strip("|").split("|")]
+  table = run_table(straight, "--at", "0.5")
+  assert table.returncode == 0, table.stderr
+  cells = table_cells(table.stdout)[2]
   assert cells[:4] + cells[6:8] == ["straight", "bodygen", "cheetah", "6", "4", "240"]  # read from the run's events
   state, final = params(straight / CHECKPOINT)
   assert state["epoch"] == 4 and state["interactions"] == 240
