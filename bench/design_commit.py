@@ -141,10 +141,13 @@ def main() -> None:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", type=Path, default=None, help="directory for design_commit.md and design_commit.json")
   args = p.parse_args()
+  for flag, value in (("--repeats", args.repeats), ("--commit-repeats", args.commit_repeats)):
+    if value is not None and value < 1:
+      p.error(f"{flag} must be at least 1, got {value}")
   device = simulation_device(args.device)
   cuda = device.type == "cuda"
-  repeats = args.repeats or (100 if cuda else 5)
-  commit_repeats = args.commit_repeats or (10 if cuda else 3)
+  repeats = args.repeats if args.repeats is not None else (100 if cuda else 5)
+  commit_repeats = args.commit_repeats if args.commit_repeats is not None else (10 if cuda else 3)
   rows = []
   for task in args.tasks:
     for n in args.num_worlds:

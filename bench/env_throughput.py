@@ -410,6 +410,8 @@ def main() -> None:
     p.error(f"--steps must be at least 1, got {args.steps}")
   if args.cpu_designs < 1:
     p.error(f"--cpu-designs must be at least 1, got {args.cpu_designs}")
+  if args.cpu_seconds <= 0:
+    p.error(f"--cpu-seconds must be positive, got {args.cpu_seconds}")
   if args.warmup is None:
     args.warmup = 100 if cuda else 30
   min_warmup = MIN_WARMUP_STEP_GRAPH if cuda and args.step_graph else MIN_WARMUP

@@ -21,7 +21,7 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-from env_throughput import random_actions  # noqa: E402  (the same action mix; bench/ is on the script's path)
+from env_throughput import MIN_WARMUP, MIN_WARMUP_STEP_GRAPH, random_actions  # noqa: E402  (bench/ is on the path)
 
 from gecode_warp.env import CoDesignEnv  # noqa: E402
 
@@ -57,6 +57,13 @@ def main() -> None:
   parser.add_argument("--steps", type=int, default=300)
   parser.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
   args = parser.parse_args()
+  if args.steps < 1:
+    parser.error(f"--steps must be at least 1, got {args.steps}")
+  min_warmup = MIN_WARMUP_STEP_GRAPH if args.step_graph else MIN_WARMUP
+  if args.warmup < min_warmup:
+    parser.error(
+      f"--warmup {args.warmup} is too small: it must be at least {min_warmup} (kernel loading and graph capture)"
+    )
   if not torch.cuda.is_available():
     sys.exit("sync_check needs CUDA")
   rows = []

@@ -110,6 +110,9 @@ def main() -> None:
     "--compile", nargs="+", choices=["eager", "compiled"], default=["eager"], help="the update's network evaluations"
   )
   args = parser.parse_args()
+  for name, least in (("settle", 0), ("warmup", 0), ("epochs", 1), ("interactions", 1)):
+    if getattr(args, name) < least:
+      parser.error(f"--{name} must be at least {least}, got {getattr(args, name)}")
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   ppo_args = {"batch": args.batch, "minibatch": args.minibatch, "passes": args.passes}
   trainer = Trainer(

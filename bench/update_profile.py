@@ -161,6 +161,9 @@ def main() -> None:
   parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded", "packed"])
   parser.add_argument("--seed", type=int, default=0, help="seed of the env, the networks and the actions")
   args = parser.parse_args()
+  for name, least in (("epochs", 1), ("steps", 1), ("warmup", 0), ("profile_steps", 1), ("top", 1)):
+    if getattr(args, name) < least:
+      parser.error(f"--{name.replace('_', '-')} must be at least {least}, got {getattr(args, name)}")
   torch.manual_seed(args.seed)
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, seed=args.seed)
   env.reset()
@@ -196,10 +199,11 @@ def main() -> None:
         }
         census = None if minibatches[2] is None else step_census(ppo, minibatches[2], 2, layout, capacity)
       cells = " | ".join("-" if math.isnan(ms[st]) else f"{ms[st]:.2f}" for st in range(3))
+      update = "-" if census is None else f"{ms[2] * steps_per_update / 1e3:.2f}"
       moved = "- | - | -" if census is None else f"{census[0]:,.0f} | {census[1]:.1f} | {census[1] / ms[2]:.2f}"
       print(
         f"| {args.task} | {args.num_worlds} | {name} | {matmul} | {layout} | {args.minibatch} | {cells} |"
-        f" {ms[2] * steps_per_update / 1e3:.2f} | {moved} | {mean_rows:.1f} of {env.num_limbs} |"
+        f" {update} | {moved} | {mean_rows:.1f} of {env.num_limbs} |"
         f" {slots[layout]:,} | {build_s:.3f} |",
         flush=True,
       )
