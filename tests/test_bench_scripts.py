@@ -81,6 +81,48 @@ def table_lines(out: str) -> list[list[str]]:
   return table_cells("\n".join(line for line in out.splitlines() if line.startswith("|")))
 
 
+USAGE_ERRORS = [
+  # env_throughput: timed steps, exported designs and the CPU seconds (the GPU/CPU ratio divides by them) must be
+  # positive and the warm-up must load the kernels
+  ("env_throughput", "bench_config", ["--steps", "0"], "--steps must be at least 1, got 0"),
+  ("env_throughput", "bench_config", ["--cpu-designs", "0"], "--cpu-designs must be at least 1, got 0"),
+  ("env_throughput", "bench_config", ["--cpu-seconds", "0"], "--cpu-seconds must be positive, got 0.0"),
+  (
+    "env_throughput",
+    "bench_config",
+    ["--warmup", "0"],
+    "--warmup 0 is too small: it must be at least 1 (kernel loading)",
+  ),
+  # train_throughput: negative settle or warm-up epochs would shift the timed window; no timed epoch leaves nothing to
+  # average, no interactions nothing to extrapolate to
+  ("train_throughput", "Trainer", ["--settle", "-1"], "--settle must be at least 0, got -1"),
+  ("train_throughput", "Trainer", ["--warmup", "-1"], "--warmup must be at least 0, got -1"),
+  ("train_throughput", "Trainer", ["--epochs", "0"], "--epochs must be at least 1, got 0"),
+  ("train_throughput", "Trainer", ["--interactions", "0"], "--interactions must be at least 1, got 0"),
+  # update_profile: no collected epoch (no batch), no timed or profiled step (ms per step divides by them), a negative
+  # warm-up or no kernel listed
+  ("update_profile", "CoDesignEnv", ["--epochs", "0"], "--epochs must be at least 1, got 0"),
+  ("update_profile", "CoDesignEnv", ["--steps", "0"], "--steps must be at least 1, got 0"),
+  ("update_profile", "CoDesignEnv", ["--warmup", "-1"], "--warmup must be at least 0, got -1"),
+  ("update_profile", "CoDesignEnv", ["--profile-steps", "0"], "--profile-steps must be at least 1, got 0"),
+  ("update_profile", "CoDesignEnv", ["--top", "0"], "--top must be at least 1, got 0"),
+  # design_commit: 0 repeats used to fall back to the default, negative ones to divide by them or take the median of
+  # nothing
+  ("design_commit", "bench_config", ["--repeats", "0"], "--repeats must be at least 1, got 0"),
+  ("design_commit", "bench_config", ["--commit-repeats", "0"], "--commit-repeats must be at least 1, got 0"),
+  ("design_commit", "bench_config", ["--commit-repeats", "-2"], "--commit-repeats must be at least 1, got -2"),
+  # env_profile: no profiled step (the per-step times divide by them)
+  ("env_profile", "profile_task", ["--steps", "0"], "--steps must be at least 1, got 0"),
+]
+
+
+@pytest.mark.parametrize(("script", "heavy", "argv", "message"), USAGE_ERRORS)
+def test_usage_errors(monkeypatch, capsys, script, heavy, argv, message):
+  """Each script's counts that would crash, divide by zero or misreport (reasons in `USAGE_ERRORS`): usage errors that
+  name the value, before `heavy` (the first costly call) runs."""
+  assert message in usage_error(bench(script), heavy, monkeypatch, capsys, "--device", "cpu", *argv)
+
+
 # ---------------------------------------------------------------------------------------------------- env_throughput
 
 
@@ -254,21 +296,6 @@ def test_env_throughput_rows(tmp_path, monkeypatch, capsys, argv, steps, warmup)
     " the walker-hard env of 8 worlds at the end of its window."
   )
   assert not (tmp_path / "env_throughput.md").exists()
-
-
-@pytest.mark.parametrize(
-  ("argv", "message"),
-  [
-    (["--steps", "0"], "--steps must be at least 1, got 0"),
-    (["--cpu-designs", "0"], "--cpu-designs must be at least 1, got 0"),
-    (["--cpu-seconds", "0"], "--cpu-seconds must be positive, got 0.0"),
-    (["--warmup", "0"], "--warmup 0 is too small: it must be at least 1 (kernel loading)"),
-  ],
-)
-def test_env_throughput_usage_errors(monkeypatch, capsys, argv, message):
-  """Timed steps, exported designs and the CPU seconds (which the GPU/CPU ratio divides by) must be positive and the
-  warm-up must load the kernels: usage errors that name the value, before any env is built."""
-  assert message in usage_error(bench("env_throughput"), "bench_config", monkeypatch, capsys, "--device", "cpu", *argv)
 
 
 def test_cpu_worker(monkeypatch):
@@ -579,21 +606,6 @@ def test_train_throughput_variants(monkeypatch, capsys, argv, settle, variants):
     assert len(adam) > 0 and all(torch.equal(a, b) for a, b in zip(adam, measured[0][4], strict=True))
 
 
-@pytest.mark.parametrize(
-  ("argv", "message"),
-  [
-    (["--settle", "-1"], "--settle must be at least 0, got -1"),
-    (["--warmup", "-1"], "--warmup must be at least 0, got -1"),
-    (["--epochs", "0"], "--epochs must be at least 1, got 0"),
-    (["--interactions", "0"], "--interactions must be at least 1, got 0"),
-  ],
-)
-def test_train_throughput_usage_errors(monkeypatch, capsys, argv, message):
-  """Negative settle or warm-up epochs (which would shift the timed window), no timed epoch (nothing to average) or
-  no interactions to extrapolate to: usage errors that name the value, before the trainer is built."""
-  assert message in usage_error(bench("train_throughput"), "Trainer", monkeypatch, capsys, "--device", "cpu", *argv)
-
-
 # ---------------------------------------------------------------------------------------------------- update_profile
 
 
@@ -857,22 +869,6 @@ def test_update_profile_without_minibatches(monkeypatch, capsys, missing, tables
   assert len(seen["tables"]) == tables and out.count("control-stage minibatch step") == tables
 
 
-@pytest.mark.parametrize(
-  ("argv", "message"),
-  [
-    (["--epochs", "0"], "--epochs must be at least 1, got 0"),
-    (["--steps", "0"], "--steps must be at least 1, got 0"),
-    (["--warmup", "-1"], "--warmup must be at least 0, got -1"),
-    (["--profile-steps", "0"], "--profile-steps must be at least 1, got 0"),
-    (["--top", "0"], "--top must be at least 1, got 0"),
-  ],
-)
-def test_update_profile_usage_errors(monkeypatch, capsys, argv, message):
-  """No collected epoch (no batch), no timed or profiled step (ms per step divides by them), a negative warm-up or
-  no kernel listed: usage errors that name the value, before the env is built."""
-  assert message in usage_error(bench("update_profile"), "CoDesignEnv", monkeypatch, capsys, "--device", "cpu", *argv)
-
-
 # ----------------------------------------------------------------------------------------------------- design_commit
 
 
@@ -961,20 +957,6 @@ def test_design_commit_defaults(monkeypatch, capsys):
   tasks = ["crawler", "walker-hard"]
   assert calls == [(t, n, CPU, 5, 3, 0) for t in tasks for n in (32, 64)]
   assert [c[:2] for c in table_lines(out)[2:]] == [[t, str(n)] for t in tasks for n in (32, 64)]
-
-
-@pytest.mark.parametrize(
-  ("argv", "message"),
-  [
-    (["--repeats", "0"], "--repeats must be at least 1, got 0"),
-    (["--commit-repeats", "0"], "--commit-repeats must be at least 1, got 0"),
-    (["--commit-repeats", "-2"], "--commit-repeats must be at least 1, got -2"),
-  ],
-)
-def test_design_commit_usage_errors(monkeypatch, capsys, argv, message):
-  """Zero or negative repeats (0 used to fall back to the default, negative ones to divide by them or take the median
-  of nothing): usage errors that name the value, before any model is built."""
-  assert message in usage_error(bench("design_commit"), "bench_config", monkeypatch, capsys, "--device", "cpu", *argv)
 
 
 # ------------------------------------------------------------------------------- env_profile and profiler_time
@@ -1079,12 +1061,6 @@ def test_env_profile_table(monkeypatch, capsys):
     [f"`{'k' * 87}...`", "60.0", "0.0", "60.0"],
     ["`a`", "300.0", "250.0", "50.0"],
   ]
-
-
-def test_env_profile_usage_error(monkeypatch, capsys):
-  """No profiled step (the per-step times divide by them): a usage error that names the value."""
-  err = usage_error(bench("env_profile"), "profile_task", monkeypatch, capsys, "--device", "cpu", "--steps", "0")
-  assert "--steps must be at least 1, got 0" in err
 
 
 # -------------------------------------------------------------------------------------------------- physics_capacity
