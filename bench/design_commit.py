@@ -28,6 +28,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING  # hide Warp's init banner and per-module load lines
 
 import mujoco_warp as mjw  # noqa: E402
+from arg_checks import require_at_least  # noqa: E402
 
 from gecode_warp import DesignSpace  # noqa: E402
 from gecode_warp.devices import default_device, simulation_device  # noqa: E402
@@ -141,9 +142,7 @@ def main() -> None:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", type=Path, default=None, help="directory for design_commit.md and design_commit.json")
   args = p.parse_args()
-  for flag, value in (("--repeats", args.repeats), ("--commit-repeats", args.commit_repeats)):
-    if value is not None and value < 1:
-      p.error(f"{flag} must be at least 1, got {value}")
+  require_at_least(p, args, repeats=1, commit_repeats=1)
   device = simulation_device(args.device)
   cuda = device.type == "cuda"
   repeats = args.repeats if args.repeats is not None else (100 if cuda else 5)

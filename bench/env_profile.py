@@ -28,6 +28,7 @@ from torch.profiler import ProfilerActivity, profile
 
 wp.config.log_level = wp.LOG_WARNING
 
+from arg_checks import require_at_least  # noqa: E402
 from env_throughput import NUM_ACTION_SETS, RawReplay, random_actions, record_window, sync  # noqa: E402
 from profiler_time import self_us  # noqa: E402
 
@@ -105,8 +106,7 @@ def main() -> None:
   parser.add_argument("--top", type=int, default=20, help="kernels listed")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
-  if args.steps < 1:
-    parser.error(f"--steps must be at least 1, got {args.steps}")
+  require_at_least(parser, args, steps=1)
   cuda = torch.device(args.device).type == "cuda"
   for task in args.tasks:
     profile_task(task, args, cuda)

@@ -56,6 +56,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING  # hide Warp's init banner and per-module load lines
 
 import mujoco_warp as mjw  # noqa: E402
+from arg_checks import require_at_least  # noqa: E402
 
 from gecode_warp.devices import default_device, simulation_device  # noqa: E402
 from gecode_warp.env import _EAGER_STEPS, STAGE_CONTROL, CoDesignEnv, EnvActions  # noqa: E402
@@ -406,10 +407,7 @@ def main() -> None:
   cuda = device.type == "cuda"
   if args.steps is None:
     args.steps = 200 if cuda else 10
-  if args.steps < 1:
-    p.error(f"--steps must be at least 1, got {args.steps}")
-  if args.cpu_designs < 1:
-    p.error(f"--cpu-designs must be at least 1, got {args.cpu_designs}")
+  require_at_least(p, args, steps=1, cpu_designs=1)
   if args.cpu_seconds <= 0:
     p.error(f"--cpu-seconds must be positive, got {args.cpu_seconds}")
   if args.warmup is None:

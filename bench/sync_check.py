@@ -21,6 +21,7 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
+from arg_checks import require_at_least  # noqa: E402
 from env_throughput import MIN_WARMUP, MIN_WARMUP_STEP_GRAPH, random_actions  # noqa: E402  (bench/ is on the path)
 
 from gecode_warp.env import CoDesignEnv  # noqa: E402
@@ -57,8 +58,7 @@ def main() -> None:
   parser.add_argument("--steps", type=int, default=300)
   parser.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
   args = parser.parse_args()
-  if args.steps < 1:
-    parser.error(f"--steps must be at least 1, got {args.steps}")
+  require_at_least(parser, args, steps=1)
   min_warmup = MIN_WARMUP_STEP_GRAPH if args.step_graph else MIN_WARMUP
   if args.warmup < min_warmup:
     parser.error(

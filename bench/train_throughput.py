@@ -45,6 +45,8 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
+from arg_checks import require_at_least  # noqa: E402
+
 from gecode_warp.config import PPOConfig, TrainConfig  # noqa: E402
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.ppo.bodygen import BodyGenPPO  # noqa: E402
@@ -110,9 +112,7 @@ def main() -> None:
     "--compile", nargs="+", choices=["eager", "compiled"], default=["eager"], help="the update's network evaluations"
   )
   args = parser.parse_args()
-  for name, least in (("settle", 0), ("warmup", 0), ("epochs", 1), ("interactions", 1)):
-    if getattr(args, name) < least:
-      parser.error(f"--{name} must be at least {least}, got {getattr(args, name)}")
+  require_at_least(parser, args, settle=0, warmup=0, epochs=1, interactions=1)
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   ppo_args = {"batch": args.batch, "minibatch": args.minibatch, "passes": args.passes}
   trainer = Trainer(

@@ -37,6 +37,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 wp.config.log_level = wp.LOG_WARNING
 
+from arg_checks import require_at_least  # noqa: E402
 from profiler_time import self_us  # noqa: E402  (bench/ is on the script's path)
 
 from gecode_warp.config import PPOConfig  # noqa: E402
@@ -161,9 +162,7 @@ def main() -> None:
   parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded", "packed"])
   parser.add_argument("--seed", type=int, default=0, help="seed of the env, the networks and the actions")
   args = parser.parse_args()
-  for name, least in (("epochs", 1), ("steps", 1), ("warmup", 0), ("profile_steps", 1), ("top", 1)):
-    if getattr(args, name) < least:
-      parser.error(f"--{name.replace('_', '-')} must be at least {least}, got {getattr(args, name)}")
+  require_at_least(parser, args, epochs=1, steps=1, warmup=0, profile_steps=1, top=1)
   torch.manual_seed(args.seed)
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, seed=args.seed)
   env.reset()
