@@ -71,6 +71,7 @@ case $mode in
       --step-graph --update-modes graphs --matmul high bf16 --rows packed --compile eager compiled ;;
   codesign)
     I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-} RT=${RT:-}
+    rm -rf "$OUT/runs"  # a rerun into the same OUT replaces its runs (a new run refuses a run directory in use)
     enc=${ENC:-}
     rae() { run "rae_$1" "$R" python3 -m gecode_warp.rae --task "$1" --out "$OUT/rae/$1" --device cuda; }
     if [ "$R" -gt 0 ]; then

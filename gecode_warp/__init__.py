@@ -6,11 +6,20 @@ first use, so that the design and task modules load without mujoco_warp.
 """
 
 from .design import DesignSpace, DesignState, LimbAttributes
-from .tasks import TASK_NAMES, TaskSpec, get_task
+from .tasks import TASK_NAMES, TaskSpec, get_task, paper_variant
 
 _ENV_NAMES = ("CoDesignEnv", "EnvActions", "EnvObs")
 
-__all__ = ["TASK_NAMES", "DesignSpace", "DesignState", "LimbAttributes", "TaskSpec", "get_task", *_ENV_NAMES]
+__all__ = [
+  "TASK_NAMES",
+  "DesignSpace",
+  "DesignState",
+  "LimbAttributes",
+  "TaskSpec",
+  "get_task",
+  "paper_variant",
+  *_ENV_NAMES,
+]
 
 
 def __getattr__(name: str):

@@ -11,6 +11,7 @@ import dataclasses
 import sys
 import types
 import typing
+from pathlib import Path
 from typing import Any, Literal
 
 
@@ -48,6 +49,16 @@ def _add_fields(parser: argparse.ArgumentParser, cls, prefix: str, defaults: boo
       )
     else:
       parser.add_argument(flag, dest=prefix + f.name, type=base, choices=choices, default=default, help=help_text)
+
+
+def make_dir(path: Path, flag: str) -> Path:
+  """Create the directory `path` (and its parents) for the option `flag`; a ValueError (a usage error) names both
+  if it cannot be made, e.g. because a file is there."""
+  try:
+    path.mkdir(parents=True, exist_ok=True)
+  except OSError as e:
+    raise ValueError(f"{flag} {path} cannot be made a directory ({type(e).__name__}: {e})") from e
+  return path
 
 
 class _Parser(argparse.ArgumentParser):

@@ -22,6 +22,7 @@ _COUNT: _Rule = (lambda v: v >= 1, ">= 1")
 _NON_NEGATIVE: _Rule = (lambda v: v >= 0, ">= 0")
 _FRACTION: _Rule = (lambda v: 0 <= v <= 1, "in [0, 1]")
 _TASK: _Rule = (lambda v: v in TASK_NAMES, f"one of {', '.join(TASK_NAMES)}")
+_DEVICE: _Rule = (lambda v: v is None or v != "", "None (the default device) or a torch device such as cpu or cuda:0")
 
 
 # the Morphogene hyper-parameters, shared by the CLI's `GeCodeConfig` and the algorithm's `MorphogeneConfig`
@@ -53,12 +54,15 @@ _TYPES: dict[type, _Rule] = {
 
 
 def _type_rule(annotation) -> _Rule | None:
-  """The rule of a field's annotation: its base type, or its Literal's choices (None allowed where optional)."""
+  """The rule of a field's annotation: its base type (a nested config's class), or its Literal's choices (None allowed
+  where optional)."""
   base, choices = field_type(annotation)
   if choices is not None:
     rule = (lambda v: v in choices, "one of " + ", ".join(map(str, choices)))
   elif base in _TYPES:
     rule = _TYPES[base]
+  elif dataclasses.is_dataclass(base):
+    rule = (lambda v: isinstance(v, base), f"a {base.__name__}")
   else:
     return None
   return _optional(rule) if type(None) in typing.get_args(annotation) else rule
@@ -202,8 +206,12 @@ class TrainConfig:
   run_dir: str = _help("directory of this run (config, checkpoints, TensorBoard events)", default="runs/default")
   log_every: int = _help("epochs between log lines (and host transfers of logging scalars)", default=1)
   checkpoint_every: int = _help("epochs between checkpoints", default=10)
-  resume: str | None = _help("continue the run in this directory from its last checkpoint", default=None)
-  eval: str | None = _help("evaluate this checkpoint deterministically instead of training", default=None)
+  resume: str | None = _help("continue the run in this run directory from its last checkpoint", default=None)
+  eval: str | None = _help(
+    "evaluate this checkpoint file deterministically instead of training; the best designs are written as MJCF to"
+    " eval/best_<k>.xml beside it",
+    default=None,
+  )
   eval_episodes: int = _help("episodes per deterministic evaluation", default=64)
   eval_every: int = _help(
     "epochs between deterministic evaluations logged during training (BodyGen's exec_R_eps, TensorBoard"
@@ -217,6 +225,7 @@ class TrainConfig:
     _check(
       self,
       task=_TASK,
+      device=_DEVICE,
       num_worlds=_optional(_COUNT),
       nconmax=_optional(_COUNT),
       njmax=_optional(_COUNT),

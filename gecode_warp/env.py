@@ -144,8 +144,8 @@ class CoDesignEnv:
     device: torch device ("cpu" runs on the Warp CPU device, "cuda[:i]" on that GPU).
     seed: seed of the reset noise.
     cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
-    step_graph: replay the whole step from one CUDA graph instead (CUDA and `cuda_graph` only; a
-      ValueError for TerrainCrosser, whose lift syncs); opt-in until checked on a GPU.
+    step_graph: replay the whole step from one CUDA graph instead (a ValueError without CUDA and
+      `cuda_graph`, and for TerrainCrosser, whose lift syncs); opt-in until checked on a GPU.
     nconmax, njmax: contact (pooled) and constraint-row capacity per world (see `SupersetModel`).
   """
 
@@ -168,6 +168,11 @@ class CoDesignEnv:
     if step_graph and self.spec.lift_step is not None:
       raise ValueError(f"step_graph=True is not available for {self.spec.name}: its reset lift syncs with the host")
     self.device = simulation_device(device)
+    if step_graph and not (cuda_graph and self.device.type == "cuda"):
+      raise ValueError(
+        f"step_graph=True replays the step from a CUDA graph: it needs a CUDA device and cuda_graph=True, got device"
+        f" {self.device} and cuda_graph={cuda_graph}"
+      )
     self.space = DesignSpace(self.spec, self.device)
     self.sim = SupersetModel(self.space, num_worlds, nconmax=nconmax, njmax=njmax)
     self.num_worlds = num_worlds

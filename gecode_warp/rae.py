@@ -20,8 +20,8 @@ from pathlib import Path
 import torch
 import warp as wp
 
-from .cli import parse_config
-from .config import _COUNT, _TASK, _check, _help
+from .cli import make_dir, parse_config
+from .config import _COUNT, _DEVICE, _TASK, _check, _help
 from .design import DesignSpace
 from .devices import default_device, simulation_device
 from .morphogene.data import MorphologyDataset
@@ -44,7 +44,13 @@ class RAERunConfig(RAEConfig):
 
   def __post_init__(self):
     super().__post_init__()
-    _check(self, task=_TASK, eval_size=(lambda v: v >= 2, ">= 2 (1-NN needs a neighbour)"), spearman_pairs=_COUNT)
+    _check(
+      self,
+      task=_TASK,
+      device=_DEVICE,
+      eval_size=(lambda v: v >= 2, ">= 2 (1-NN needs a neighbour)"),
+      spearman_pairs=_COUNT,
+    )
 
 
 def _write_json(path: Path, value: dict) -> None:
@@ -59,11 +65,7 @@ def _finish(run: RAERunConfig, given: set[str]) -> tuple[RAERunConfig, torch.dev
   once the training is done)."""
   device = simulation_device(run.device or default_device())
   out = Path(run.out or f"runs/rae/{run.task}")
-  try:
-    out.mkdir(parents=True, exist_ok=True)
-  except OSError as e:
-    raise ValueError(f"--out {out} cannot be made a directory ({type(e).__name__}: {e})") from e
-  return run, device, out
+  return run, device, make_dir(out, "--out")
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -154,6 +154,7 @@ class SupersetModel:
     batch = dict.fromkeys(DESIGN_FIELDS + DERIVED_FIELDS, num_worlds)
     with wp.ScopedDevice(self.wp_device):
       self.model = mjw.put_model(mjm, batch_sizes=batch)
+      self.model.opt.warn_overflow = 0  # no kernel prints: the overflow of each world is in `data.overflow`
       self.data = mjw.make_data(mjm, nworld=num_worlds, nconmax=nconmax, njmax=njmax)
       active = np.ones((num_worlds, mjm.ngeom), dtype=np.int32)
       self._geom_active_wp = wp.array(active, dtype=int)

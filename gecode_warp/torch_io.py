@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -24,3 +25,8 @@ def load_saved(path: str | Path, keys: Sequence[str], kind: str, description: st
   if missing:
     raise ValueError(f"{path} is not {description}: it lacks {', '.join(missing)}")
   return saved
+
+
+def file_sha256(path: str | Path) -> str:
+  """The SHA-256 hex digest of the file at `path` (a checkpoint records its encoder's)."""
+  return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -21,7 +21,7 @@ import torch
 import warp as wp
 
 from . import distributed
-from .cli import parse_config
+from .cli import make_dir, parse_config
 from .config import GeCodeConfig, PPOConfig, TrainConfig
 from .devices import default_device, simulation_device
 from .env import CoDesignEnv
@@ -31,7 +31,7 @@ from .morphogene.rae import load_encoder, read_encoder
 from .ppo.bodygen import BodyGenPPO
 from .ppo.gecode import GeCodePPO
 from .tasks import get_task, paper_variant
-from .torch_io import load_saved
+from .torch_io import file_sha256, load_saved
 
 CHECKPOINT = "checkpoint.pt"
 RESUME_FLAGS = ("interactions", "log_every", "checkpoint_every", "eval_every", "eval_episodes", "gecode.encoder")
@@ -45,6 +45,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
   readable encoder of the task)."""
   device = cfg.device or default_device()
   simulation_device(device)  # ValueError names a device the env cannot run on
+  if cfg.step_graph and not device.startswith("cuda"):
+    raise ValueError(f"--step-graph replays the env step from a CUDA graph: it needs a CUDA device, not {device}")
   worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if device.startswith("cuda") else 16)
   gecode = cfg.gecode
   if cfg.algo == "gecode":
@@ -63,16 +65,18 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
 
 
 def add_pending(pending: dict[str, torch.Tensor], values: dict[str, torch.Tensor]) -> None:
-  """Add an epoch's device scalars (episode stats, losses) to the logging window's sums, on the device."""
+  """Add an epoch's device scalars (episode stats, losses) to the logging window, on the device: per key [2] the sum
+  of its finite values and their count (an update without a minibatch step has NaN losses)."""
   for k, v in values.items():
-    pending[k] = pending.get(k, torch.zeros((), device=v.device)) + v
+    finite = torch.isfinite(v)
+    pending[k] = pending.get(k, torch.zeros(2, device=v.device)) + torch.stack([torch.where(finite, v, 0), finite])
 
 
-def pending_totals(pending: dict[str, torch.Tensor]) -> dict[str, float]:
-  """The window's sums over all ranks, in one host transfer."""
+def pending_totals(pending: dict[str, torch.Tensor]) -> dict[str, tuple[float, int]]:
+  """The window's (sum, count) per key over all ranks, in one host transfer."""
   keys = list(pending)
-  totals = distributed.all_reduce_sum(torch.stack([pending[k] for k in keys]))
-  return dict(zip(keys, totals.cpu().tolist(), strict=True))
+  totals = distributed.all_reduce_sum(torch.stack([pending[k] for k in keys])).cpu().tolist()
+  return {k: (total, int(count)) for k, (total, count) in zip(keys, totals, strict=True)}
 
 
 def _to_cpu(obj):
@@ -131,6 +135,7 @@ class Trainer:
       njmax=cfg.njmax,
     )
     self.ppo = make_learner(self.env, cfg)
+    self.encoder_sha256 = file_sha256(cfg.gecode.encoder) if cfg.algo == "gecode" else None
     for net in (self.ppo.policy, self.ppo.critic):
       distributed.broadcast_state(net)
     torch.manual_seed(cfg.seed + 1000 * self.rank)  # each rank samples its own actions
@@ -180,6 +185,7 @@ class Trainer:
     }
     if isinstance(p, GeCodePPO):
       state["pool"] = p.pool.state_dict()
+      state["encoder_sha256"] = self.encoder_sha256
     return state
 
   def load_weights(self, state: dict) -> None:
@@ -192,8 +198,7 @@ class Trainer:
 
   def load_state_dict(self, state: dict) -> None:
     p = self.ppo
-    if len(state["ranks"]) != distributed.world_size():
-      raise ValueError(f"checkpoint of {len(state['ranks'])} ranks, this run has {distributed.world_size()}")
+    _check_ranks(state, str(self.run_dir))
     self.load_weights(state)
     p.load_optimizers(state["policy_opt"], state["value_opt"])
     mine = state["ranks"][self.rank]
@@ -250,7 +255,7 @@ class Trainer:
       )
     pending: dict[str, torch.Tensor] = {}
     t_log = time.perf_counter()
-    steps_since = epochs_since = 0
+    steps_since = 0
     first_epoch = self.epoch
     while self.epoch < epochs:
       stats = self.ppo.collect()
@@ -267,17 +272,18 @@ class Trainer:
       self.epoch += 1
       self.interactions += per_epoch
       steps_since += per_epoch
-      epochs_since += 1
       add_pending(pending, {**stats, **losses})
       if self.epoch % cfg.log_every == 0 or self.epoch == epochs:
-        values = pending_totals(pending)
-        # losses and pool statistics: means over ranks and the window's epochs (fewer than log_every at the end or
-        # after a resume)
-        values = {k: v if k in stats else v / (world * epochs_since) for k, v in values.items()}
+        # episode stats: sums; losses and pool statistics: means over the ranks and epochs of the window that have
+        # them (NaN if none: no minibatch step ran, the batch held fewer states than a minibatch)
+        values = {
+          k: total if k in stats else (total / count if count else math.nan)
+          for k, (total, count) in pending_totals(pending).items()
+        }
         elapsed = time.perf_counter() - t_log
         if lead:
           self._log(values, steps_since / max(elapsed, 1e-9), epochs * per_epoch - self.interactions)
-        pending, steps_since, epochs_since, t_log = {}, 0, 0, time.perf_counter()
+        pending, steps_since, t_log = {}, 0, time.perf_counter()
       t_aside = time.perf_counter()  # evaluations and checkpoints are left out of the logged steps/s
       if lead and cfg.eval_every and self.epoch % cfg.eval_every == 0:
         result = self.evaluate(cfg.eval_episodes, top=0)
@@ -299,8 +305,12 @@ class Trainer:
     print(
       f"epoch {self.epoch:5d} | steps {self.interactions:>11,d} | {steps_per_s:9.0f} steps/s"
       f" | eta {_clock(remaining / max(steps_per_s, 1e-9))} | episodes {int(episodes):6d}"
-      f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f} | policy {values['policy_loss']:+.4f}"
-      f" | value {values['value_loss']:.4f}"
+      f" | return {ret:9.2f} | length {length:6.1f} | limbs {limbs:5.2f}"
+      + (
+        f" | policy {values['policy_loss']:+.4f} | value {values['value_loss']:.4f}"
+        if math.isfinite(values["policy_loss"])
+        else " | no update: fewer trainable states than --ppo.minibatch"
+      )
       + (
         f" | hits {values['gecode/hit_rate']:.2f} | genes {values['gecode/alive']:.0f}"
         if "gecode/alive" in values
@@ -422,7 +432,8 @@ def _load_checkpoint(path: Path) -> dict:
 
 def _check_flags(values: dict, given: set[str]) -> None:
   """Reject flags the command does not take, before the config is built from the others' defaults: with --resume or
-  --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, --device), with --algo bodygen the --gecode.* flags."""
+  --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, --device), with --algo bodygen the --gecode.* flags (a
+  resumed or evaluated run's algorithm is its checkpoint's: `_finish` checks those)."""
   for mode, free in (("resume", RESUME_FLAGS), ("eval", EVAL_FLAGS)):
     fixed = given - set(free) - {"resume", "eval", "device"}
     if values[mode] is not None and fixed:
@@ -431,18 +442,46 @@ def _check_flags(values: dict, given: set[str]) -> None:
         f"{_flags(fixed)}"
       )
   ignored = {name for name in given if name.startswith("gecode.")}
-  if values["algo"] == "bodygen" and ignored:
+  if values["algo"] == "bodygen" and ignored and values["resume"] is None and values["eval"] is None:
     raise ValueError(f"--algo bodygen has no Morphogenes: {_flags(ignored)} would be ignored")
+
+
+def _check_ranks(state: dict, run_dir: str) -> None:
+  """A run resumes with the number of ranks it trained on (each rank's worlds and generators are its own)."""
+  ranks, here = len(state["ranks"]), distributed.world_size()
+  if ranks != here:
+    launch = "python -m gecode_warp.train" if ranks == 1 else f"torchrun --nproc-per-node {ranks} -m gecode_warp.train"
+    raise ValueError(
+      f"the run in {run_dir} trained on {ranks} ranks, and this one has {here}: resume it with `{launch} --resume "
+      f"{run_dir}`"
+    )
+
+
+def _check_encoder(path: str, state: dict, source: str) -> None:
+  """The encoder at `path` must be the one the checkpoint's run trained with (its file's SHA-256 digest)."""
+  saved = state["config"]["gecode"]["encoder"]
+  if not Path(path).is_file():
+    raise FileNotFoundError(
+      f"the run of {source} trained with the Morphogene encoder {saved}, and {path} is not a file: pass"
+      " --gecode.encoder with that encoder at its new path"
+    )
+  recorded = state.get("encoder_sha256")
+  if file_sha256(path) != recorded:
+    raise ValueError(
+      f"{path} is not the Morphogene encoder the run of {source} trained with ({saved}, SHA-256 {recorded}): pass"
+      " --gecode.encoder with that encoder"
+    )
 
 
 def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None]:
   """The run's resolved config and the checkpoint it resumes or evaluates (None for a new run).
 
-  A new run needs a run directory without a checkpoint. A resumed run keeps its saved config but for `RESUME_FLAGS`
-  and --device given with --resume (its --interactions must exceed those done), and writes to the directory it was
-  resumed from; an evaluation uses the saved config but for `EVAL_FLAGS`, with --eval-episodes worlds, on --device
-  (default: cuda if available). An evaluation runs in one process (under torchrun every rank would evaluate and
-  export).
+  A new run needs a run directory without another run's checkpoint or config (it is created here). A resumed run keeps
+  its saved config but for `RESUME_FLAGS` and --device given with --resume (its --interactions must exceed those
+  done, its ranks must be those it trained on), and writes to the directory it was resumed from; an evaluation uses
+  the saved config but for `EVAL_FLAGS`, with --eval-episodes worlds, on --device (default: cuda if available). Both
+  need the encoder a GeCode run trained with (--gecode.encoder: that file at another path). An evaluation runs in one
+  process (under torchrun every rank would evaluate and export).
   """
   if cfg.eval and int(os.environ.get("WORLD_SIZE", "1")) > 1:
     raise ValueError(f"--eval runs in one process, not under torchrun (WORLD_SIZE {os.environ['WORLD_SIZE']})")
@@ -450,23 +489,49 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
   if cfg.resume and cfg.eval:
     raise ValueError(f"--resume {cfg.resume} and --eval {cfg.eval} exclude each other")
   if cfg.resume:
+    if Path(cfg.resume).is_file():
+      raise ValueError(
+        f"--resume takes a run directory, and {cfg.resume} is a file: resume its run with --resume "
+        f"{Path(cfg.resume).parent}"
+      )
+    source = f"--resume {cfg.resume}"
     state = _load_checkpoint(Path(cfg.resume) / CHECKPOINT)
+    _check_ranks(state, cfg.resume)
     free = set(RESUME_FLAGS)
     changes = {"run_dir": cfg.resume, "resume": cfg.resume, "device": cfg.device or state["config"]["device"]}
   elif cfg.eval:
+    if Path(cfg.eval).is_dir():
+      raise ValueError(
+        f"--eval takes a checkpoint file, and {cfg.eval} is a directory: evaluate its run with --eval "
+        f"{Path(cfg.eval) / CHECKPOINT}"
+      )
+    source = f"--eval {cfg.eval}"
     state = _load_checkpoint(Path(cfg.eval))
     free = set(EVAL_FLAGS)
     changes = {"eval": cfg.eval, "eval_episodes": cfg.eval_episodes, "num_worlds": cfg.eval_episodes, "resume": None}
     changes["device"] = cfg.device
   else:
-    resolved, existing = resolve(cfg), Path(cfg.run_dir) / CHECKPOINT
-    if existing.exists():
+    resolved, run_dir = resolve(cfg), Path(cfg.run_dir)
+    if (run_dir / CHECKPOINT).exists():
       raise ValueError(
-        f"{cfg.run_dir} already holds a run ({existing}): continue it with --resume {cfg.run_dir}, or give another "
-        "--run-dir"
+        f"{cfg.run_dir} already holds a run ({run_dir / CHECKPOINT}): continue it with --resume {cfg.run_dir}, or give"
+        " another --run-dir"
       )
+    if (run_dir / "config.json").exists():
+      raise ValueError(
+        f"{cfg.run_dir} already holds a run that stopped before its first checkpoint ({run_dir / 'config.json'}):"
+        " give another --run-dir, or remove it first"
+      )
+    make_dir(run_dir, "--run-dir")
     return resolved, None
-  resolved = resolve(_with_fields(_saved_config(state, **changes), cfg, free & given))
+  saved = _saved_config(state, **changes)
+  ignored = {name for name in given if name.startswith("gecode.")}
+  if saved.algo == "bodygen" and ignored:
+    raise ValueError(f"the run of {source} is BodyGen's, which has no Morphogenes: {_flags(ignored)} would be ignored")
+  merged = _with_fields(saved, cfg, free & given)
+  if merged.algo == "gecode":
+    _check_encoder(merged.gecode.encoder, state, source)
+  resolved = resolve(merged)
   if cfg.resume and resolved.interactions <= state["interactions"]:
     raise ValueError(
       f"the run in {cfg.resume} has done {state['interactions']:,d} of its {resolved.interactions:,d} interactions:"
@@ -486,6 +551,8 @@ def main(argv: list[str] | None = None) -> None:
     result = trainer.evaluate(cfg.eval_episodes)
     out = Path(cfg.eval).parent / "eval"
     out.mkdir(exist_ok=True)
+    for stale in out.glob("best_*.xml"):  # an earlier evaluation's
+      stale.unlink()
     for rank, (ret, xml) in enumerate(result["best"]):
       (out / f"best_{rank}.xml").write_text(xml)
       print(f"design {rank}: return {ret:.2f} -> {out / f'best_{rank}.xml'}")

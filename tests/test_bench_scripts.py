@@ -545,10 +545,11 @@ def test_train_throughput_epoch(monkeypatch):
 
 
 def test_log_transfer():
-  """The epoch's stats and losses, each summed once into the window (1.5, 2.0, 0.25), in one host transfer."""
+  """The epoch's stats and losses, each summed once into the window with its count of finite values (a NaN loss: no
+  update step), in one host transfer."""
   tt = bench("train_throughput")
-  totals = tt.log_transfer({"a": torch.tensor(1.5), "b": torch.tensor(2.0)}, {"c": torch.tensor(0.25)})
-  assert totals == {"a": 1.5, "b": 2.0, "c": 0.25}
+  totals = tt.log_transfer({"a": torch.tensor(1.5), "b": torch.tensor(2.0)}, {"c": torch.tensor(float("nan"))})
+  assert totals == {"a": (1.5, 1), "b": (2.0, 1), "c": (0.0, 0)}
 
 
 @pytest.mark.parametrize(

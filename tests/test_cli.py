@@ -117,6 +117,10 @@ def test_range_boundaries_are_accepted(cls, argv, name, value):
     # the type is checked before the range rule: a string is named, not compared (`"4" >= 1`)
     ({"num_worlds": "4"}, "TrainConfig.num_worlds must be None or an integer, got '4'"),
     ({"interactions": "many"}, "TrainConfig.interactions must be an integer, got 'many'"),
+    # nested configs are checked too: a dict or None would fail later, far from the call
+    ({"ppo": {"batch": 10}}, "TrainConfig.ppo must be a PPOConfig, got {'batch': 10}"),
+    ({"gecode": None}, "TrainConfig.gecode must be a GeCodeConfig, got None"),
+    ({"device": ""}, "TrainConfig.device must be None (the default device) or a torch device such as cpu"),
   ],
 )
 def test_train_config_checks_types_and_choices_when_built_in_code(fields, message):
@@ -149,6 +153,10 @@ def test_configs_reject_bad_values_when_built_in_code():
     RAERunConfig(task="nope")
   with pytest.raises(ValueError, match=r"RAERunConfig.token_dim must be a positive multiple of heads \(3\), got 128"):
     RAERunConfig(heads=3)
+  with pytest.raises(ValueError, match=r"RAERunConfig.heads must be >= 1, got 0"):  # not token_dim % 0
+    RAERunConfig(heads=0)
+  with pytest.raises(ValueError, match=r"RAERunConfig.device must be None \(the default device\) or a torch device"):
+    RAERunConfig(device="")
 
 
 def test_learning_defaults_are_the_papers_table():

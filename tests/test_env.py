@@ -430,6 +430,10 @@ def test_bad_actions_raise():
     env.step(zeros(env, control=torch.zeros(2, 14, dtype=torch.int64)))
   with pytest.raises(ValueError, match="(?i)step_graph=True is not available for terraincrosser"):
     CoDesignEnv("terraincrosser", 2, step_graph=True)
+  with pytest.raises(
+    ValueError, match="step_graph=True replays the step from a CUDA graph: it needs a CUDA device and"
+  ):
+    CoDesignEnv("crawler", 2, device="cpu", step_graph=True)  # not silently eager
 
 
 def test_bad_constructor_arguments_raise():
@@ -482,11 +486,12 @@ def test_load_state_dict_checks_before_it_copies():
 
 
 def test_physics_overflow_is_reported_per_world():
-  """njmax = 2 cannot hold a crawler's floor contacts: the overflow shows up in info, per world, and
-  the default capacity never overflows."""
+  """njmax = 2 cannot hold a crawler's floor contacts: the overflow shows up in info, per world (and not as
+  mujoco_warp's kernel prints, a line per world and step), and the default capacity never overflows."""
   seen = {}
   for njmax in (2, None):
     env = CoDesignEnv("crawler", 4, njmax=njmax)
+    assert env.sim.model.opt.warn_overflow == 0
     env.reset()
     a = zeros(env, control=torch.ones(env.num_worlds, env.num_limbs))
     flagged = torch.zeros(env.num_worlds, dtype=torch.bool)

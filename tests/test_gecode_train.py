@@ -17,6 +17,7 @@ from gecode_warp.morphogene.rae import MorphologyEncoder, RAEConfig, load_encode
 from gecode_warp.ppo.gecode import GeCodePPO
 from gecode_warp.rae import main as rae_main
 from gecode_warp.tasks import get_task
+from gecode_warp.torch_io import file_sha256
 from gecode_warp.train import CHECKPOINT, Trainer, _finish
 from gecode_warp.train import main as train_main
 
@@ -107,6 +108,28 @@ def test_gecode_run_logs_anchor_updates_and_resumes(encoder, tmp_path, capsys):
   torch.testing.assert_close(trainer.ppo.pool.genes, final["pool"]["genes"], rtol=0, atol=0)
   best = final["pool"]["genes"][final["pool"]["probs"].argmax()]
   torch.testing.assert_close(trainer.ppo.eval_gene(2), best.expand(2, -1), rtol=0, atol=0)
+
+
+def test_resume_and_eval_take_only_the_encoder_the_run_trained_with(encoder, tmp_path, capsys):
+  """A GeCode checkpoint records its encoder file's SHA-256: another encoder (a rerun of the RAE, another code size)
+  or a missing one is a usage error that names the run's encoder, before any env is built."""
+  run = tmp_path / "run"
+  train_main(args(encoder, run, 60))
+  capsys.readouterr()
+  assert torch.load(run / CHECKPOINT, weights_only=False)["encoder_sha256"] == file_sha256(encoder)
+  payload = torch.load(encoder, weights_only=False)
+  first = next(iter(payload["encoder"]))
+  payload["encoder"][first] = payload["encoder"][first] + 1.0  # same task and sizes, other weights
+  other, missing = tmp_path / "other_encoder.pt", tmp_path / "moved_away.pt"
+  torch.save(payload, other)
+  for source in (["--resume", str(run), "--interactions", "120"], ["--eval", str(run / CHECKPOINT)]):
+    for path, message in [
+      (other, f"{other} is not the Morphogene encoder the run of {source[0]} {source[1]} trained with ({encoder},"),
+      (missing, f"trained with the Morphogene encoder {encoder}, and {missing} is not a file: pass --gecode.encoder"),
+    ]:
+      with pytest.raises(SystemExit) as exit_info:
+        train_main([*source, "--gecode.encoder", str(path)])
+      assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_ablation_flags_and_missing_encoder(encoder, tmp_path, monkeypatch, capsys):

@@ -115,6 +115,10 @@ def test_physics_overflows_are_logged(tmp_path, capsys):
     ),
     (["--resume", "nowhere"], "no checkpoint at nowhere/checkpoint.pt"),
     (["--eval", "nowhere.pt", "--resume", "nowhere"], "--resume nowhere and --eval nowhere.pt exclude each other"),
+    (  # on the CPU the flag would do nothing
+      ARGS + ["--step-graph", "--device", "cpu", "--interactions", "60"],
+      "--step-graph replays the env step from a CUDA graph: it needs a CUDA device, not cpu",
+    ),
   ],
 )
 def test_bad_runs_are_usage_errors(capsys, argv, message, tmp_path, monkeypatch):
@@ -140,8 +144,9 @@ def test_eval_under_torchrun_is_a_usage_error(capsys, monkeypatch):
 
 
 def test_a_log_window_averages_its_own_epochs(tmp_path, capsys):
-  """Over 4 epochs, a --log-every 2 line shows the mean losses of its 2 epochs (those of the same seeded run logged
-  every epoch); with --log-every 3 the last line covers epoch 4 alone."""
+  """Over 4 epochs, a --log-every 2 line shows the mean losses of its epochs that ran an update (those of the same
+  seeded run logged every epoch); epoch 1 (24 control states, minibatch 32) runs none, says so and is left out of
+  its window's means; with --log-every 3 the last line covers epoch 4 alone."""
 
   def lines(log_every: int) -> list[str]:
     run = tmp_path / str(log_every)
@@ -152,11 +157,14 @@ def test_a_log_window_averages_its_own_epochs(tmp_path, capsys):
     return float(re.search(rf"\| {name} ([+-]?[0-9.]+)", line).group(1))
 
   every, pairs, threes = lines(1), lines(2), lines(3)
+  assert every[0].endswith("| no update: fewer trainable states than --ppo.minibatch")
+  assert all("| policy " in line for line in every[1:])
   assert every[-1].split("| policy")[1] == threes[-1].split("| policy")[1]
-  assert pairs[0].startswith("epoch     2")
+  assert [line[:11] for line in pairs] == ["epoch     2", "epoch     4"]
+  assert pairs[0].split("| policy")[1] == every[1].split("| policy")[1]  # epoch 2's alone, not halved by epoch 1
   for name in ("policy", "value"):
-    mean = (loss(every[0], name) + loss(every[1], name)) / 2
-    assert loss(pairs[0], name) == pytest.approx(mean, abs=1.01e-4), name  # each printed to 4 decimals
+    mean = (loss(every[2], name) + loss(every[3], name)) / 2
+    assert loss(pairs[1], name) == pytest.approx(mean, abs=1.01e-4), name  # each printed to 4 decimals
   assert loss(every[1], "value") > 2e-4  # the epoch-2 value loss is not lost in the rounding
 
 
@@ -233,6 +241,13 @@ def test_finished_runs_and_foreign_files_are_usage_errors(tmp_path, capsys):
   torch.save({"weights": torch.zeros(2)}, other)
   torch.save(torch.zeros(2), tensor)  # not a dict: it lacks every key
   crawler_encoder = tmp_path / "crawler_encoder.pt"
+  stopped = tmp_path / "stopped"  # a run stopped before its first checkpoint
+  stopped.mkdir()
+  (stopped / "config.json").write_text("{}")
+  two_ranks = tmp_path / "two_ranks"  # a checkpoint of two ranks
+  two_ranks.mkdir()
+  state = torch.load(run / CHECKPOINT, weights_only=False)
+  torch.save({**state, "ranks": state["ranks"] * 2}, two_ranks / CHECKPOINT)
   torch.save({"task": "crawler", "num_slots": 29, "config": {}, "encoder": {}}, crawler_encoder)
   # --interactions: a run the checks let through would end after one epoch
   new_run = ["--task", "cheetah", "--interactions", "60", "--run-dir", str(tmp_path / "new"), "--gecode.encoder"]
@@ -248,7 +263,29 @@ def test_finished_runs_and_foreign_files_are_usage_errors(tmp_path, capsys):
       ["--eval", str(tensor)],
       f"{tensor} is not a gecode_warp training checkpoint: it lacks config, epoch, interactions",
     ),
-    (["--eval", str(tmp_path)], f"no checkpoint at {tmp_path}"),  # a directory is no checkpoint file
+    (  # each flag names the path it takes
+      ["--eval", str(run)],
+      f"--eval takes a checkpoint file, and {run} is a directory: evaluate its run with --eval {run / CHECKPOINT}",
+    ),
+    (
+      ["--resume", str(run / CHECKPOINT)],
+      f"--resume takes a run directory, and {run / CHECKPOINT} is a file: resume its run with --resume {run}",
+    ),
+    (  # a BodyGen run's checkpoint, whatever --algo defaults to
+      ["--resume", str(run), "--interactions", "120", "--gecode.encoder", str(other)],
+      f"the run of --resume {run} is BodyGen's, which has no Morphogenes: --gecode.encoder would be ignored",
+    ),
+    (
+      ["--eval", str(run / CHECKPOINT), "--gecode.encoder", str(other)],
+      f"the run of --eval {run / CHECKPOINT} is BodyGen's, which has no Morphogenes: --gecode.encoder would be",
+    ),
+    (ARGS + ["--interactions", "60", "--run-dir", str(other)], f"--run-dir {other} cannot be made a directory (File"),
+    (ARGS + ["--interactions", "60", "--run-dir", str(stopped)], f"{stopped} already holds a run that stopped before"),
+    (
+      ["--resume", str(two_ranks), "--interactions", "120"],
+      f"the run in {two_ranks} trained on 2 ranks, and this one has 1: resume it with `torchrun --nproc-per-node 2 -m"
+      f" gecode_warp.train --resume {two_ranks}`",
+    ),
     (new_run + [str(run / CHECKPOINT)], f"{run / CHECKPOINT} is not an RAE encoder file"),
     (new_run + [str(crawler_encoder)], f"the encoder {crawler_encoder} was trained on 'crawler', this run trains"),
   ]:
@@ -307,6 +344,9 @@ def test_deterministic_evaluation_exports_designs(tmp_path, capsys):
   assert "deterministic evaluation over 3 episodes: mean return" in out
   xml = (run / "eval" / "best_0.xml").read_text()
   assert xml.startswith("<mujoco") and "<motor" in xml
+  assert sorted(p.name for p in (run / "eval").iterdir()) == ["best_0.xml", "best_1.xml", "best_2.xml"]
+  main(["--eval", str(run / CHECKPOINT), "--eval-episodes", "1"])  # an evaluation's designs only, none of the last's
+  assert [p.name for p in (run / "eval").iterdir()] == ["best_0.xml"]
 
 
 def test_paper_variant_trains_the_papers_task(tmp_path):

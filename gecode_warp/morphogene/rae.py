@@ -58,17 +58,17 @@ class RAEConfig:
   use_topo_loss: bool = _help("train with the topology contrastive loss (ablation: off)", default=True)
   use_tree_loss: bool = _help("train with the tree metric loss (ablation: off)", default=True)
   lr: float = _help("Adam learning rate", default=5e-4)
-  batch: int = _help("designs per batch", default=2048)
+  batch: int = _help("designs per batch (a data set of fewer designs is one batch)", default=2048)
   epochs: int = _help("passes over the data set", default=100)
   dataset_size: int = _help("random valid designs to train on", default=100_000)
 
   def __post_init__(self):
     _check(
       self,
+      heads=_COUNT,  # before token_dim, whose rule divides by it
       token_dim=(lambda v: v >= 1 and v % self.heads == 0, f"a positive multiple of heads ({self.heads})"),
       code_dim=_COUNT,
       layers=_COUNT,
-      heads=_COUNT,
       lambda_mask=_NON_NEGATIVE,
       lambda_reg=_NON_NEGATIVE,
       lambda_topo=_NON_NEGATIVE,

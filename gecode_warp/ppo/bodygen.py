@@ -305,7 +305,8 @@ class BodyGenPPO:
     return torch.cat([control, torch.where(ready["stage"] == STAGE_TOPOLOGY, topology, attribute)]).float()
 
   def update(self, batch: Batch) -> dict[str, torch.Tensor]:
-    """`passes` passes of stage-ordered minibatches; returns device scalars (mean losses)."""
+    """`passes` passes of stage-ordered minibatches; returns device scalars (mean losses; NaN when the batch holds
+    fewer trainable states than a minibatch, so that no step runs)."""
     cfg = self.cfg
     dev = batch.stage.device
     key, orders = self.stage_orders(batch)
@@ -328,7 +329,7 @@ class BodyGenPPO:
           self.graphs.run(parts[0][0], batch, order[lo:hi])
         else:
           self._minibatch_step(batch.take(order[lo:hi]), parts, _idle_stages(host, lo, hi))
-    mean = self._loss_sum / max(cfg.passes * num_minibatches, 1)
+    mean = self._loss_sum / (cfg.passes * num_minibatches)  # NaN (0 / 0) without a step
     return dict(zip(_LOSSES, mean.unbind(), strict=True))
 
   def stage_orders(self, batch: Batch) -> tuple[torch.Tensor, list[torch.Tensor]]:
