@@ -33,6 +33,7 @@ from arg_checks import require_at_least  # noqa: E402
 from gecode_warp import DesignSpace  # noqa: E402
 from gecode_warp.devices import default_device, simulation_device  # noqa: E402
 from gecode_warp.superset import SupersetModel  # noqa: E402
+from gecode_warp.tasks import TASK_NAMES  # noqa: E402
 
 COMMIT_SIZES = (16, 64, 256)
 WARMUP_STEPS = 3
@@ -134,7 +135,7 @@ def markdown_table(rows: list[dict]) -> str:
 def main() -> None:
   device = default_device()
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  p.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
+  p.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=["crawler", "walker-hard"])
   p.add_argument("--num-worlds", nargs="+", type=int, default=[1024, 4096, 8192])
   p.add_argument("--device", default=device, help=f"torch device (default {device})")
   p.add_argument("--repeats", type=int, default=None, help="timed physics steps (default 100 on CUDA, 5 on CPU)")
@@ -142,7 +143,7 @@ def main() -> None:
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", type=Path, default=None, help="directory for design_commit.md and design_commit.json")
   args = p.parse_args()
-  require_at_least(p, args, repeats=1, commit_repeats=1)
+  require_at_least(p, args, num_worlds=1, repeats=1, commit_repeats=1)
   device = simulation_device(args.device)
   cuda = device.type == "cuda"
   repeats = args.repeats if args.repeats is not None else (100 if cuda else 5)

@@ -34,6 +34,7 @@ from profiler_time import self_us  # noqa: E402
 
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv  # noqa: E402
+from gecode_warp.tasks import TASK_NAMES  # noqa: E402
 
 
 def event_us(events, cuda: bool) -> Counter:
@@ -98,7 +99,7 @@ def profile_task(task: str, args: argparse.Namespace, cuda: bool) -> None:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--tasks", nargs="+", default=["crawler"])
+  parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=["crawler"])
   parser.add_argument("--num-worlds", type=int, default=4096)
   parser.add_argument("--device", default=default_device())
   parser.add_argument("--warmup", type=int, default=60)
@@ -106,7 +107,7 @@ def main() -> None:
   parser.add_argument("--top", type=int, default=20, help="kernels listed")
   parser.add_argument("--seed", type=int, default=0)
   args = parser.parse_args()
-  require_at_least(parser, args, steps=1)
+  require_at_least(parser, args, num_worlds=1, steps=1)
   cuda = torch.device(args.device).type == "cuda"
   for task in args.tasks:
     profile_task(task, args, cuda)

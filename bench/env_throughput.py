@@ -62,6 +62,7 @@ from gecode_warp.devices import default_device, simulation_device  # noqa: E402
 from gecode_warp.env import _EAGER_STEPS, STAGE_CONTROL, CoDesignEnv, EnvActions  # noqa: E402
 from gecode_warp.export import export_mjcf  # noqa: E402
 from gecode_warp.superset import DERIVED_FIELDS, DESIGN_FIELDS  # noqa: E402
+from gecode_warp.tasks import TASK_NAMES  # noqa: E402
 
 NUM_ACTION_SETS = 8
 ATTRIBUTE_SCALE = 0.3
@@ -381,7 +382,7 @@ def markdown_table(rows: list[dict]) -> str:
 def main() -> None:
   device = default_device()
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  p.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
+  p.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=["crawler", "walker-hard"])
   p.add_argument("--num-worlds", nargs="+", type=int, default=[1024, 4096, 8192])
   p.add_argument("--device", default=device, help=f"torch device (default {device})")
   p.add_argument("--steps", type=int, default=None, help="timed env steps (default 200 on CUDA, 10 on CPU)")
@@ -407,7 +408,7 @@ def main() -> None:
   cuda = device.type == "cuda"
   if args.steps is None:
     args.steps = 200 if cuda else 10
-  require_at_least(p, args, steps=1, cpu_designs=1)
+  require_at_least(p, args, num_worlds=1, steps=1, cpu_designs=1)
   if args.cpu_seconds <= 0:
     p.error(f"--cpu-seconds must be positive, got {args.cpu_seconds}")
   if args.warmup is None:

@@ -21,10 +21,13 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
+from arg_checks import require_at_least  # noqa: E402
+
 from gecode_warp.design import DesignSpace  # noqa: E402
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv, EnvActions  # noqa: E402
 from gecode_warp.superset import compile_slot_model  # noqa: E402
+from gecode_warp.tasks import TASK_NAMES  # noqa: E402
 
 
 def step_ms(env: CoDesignEnv) -> float:
@@ -55,10 +58,11 @@ def step_ms(env: CoDesignEnv) -> float:
 
 def main() -> None:
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  p.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
+  p.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=["crawler", "walker-hard"])
   p.add_argument("--num-worlds", type=int, default=64)
   p.add_argument("--device", default=default_device())
   args = p.parse_args()
+  require_at_least(p, args, num_worlds=1)
   print("| task | worlds | device | capacity | nconmax | njmax | physics step ms | max nefc | overflow |")
   print("|---|---|---|---|---|---|---|---|---|")
   for task in args.tasks:

@@ -25,6 +25,7 @@ from arg_checks import require_at_least  # noqa: E402
 from env_throughput import MIN_WARMUP, MIN_WARMUP_STEP_GRAPH, random_actions  # noqa: E402  (bench/ is on the path)
 
 from gecode_warp.env import CoDesignEnv  # noqa: E402
+from gecode_warp.tasks import TASK_NAMES  # noqa: E402
 
 _WARP_SYNCS = ("synchronize", "synchronize_device", "synchronize_stream", "synchronize_event")
 
@@ -52,13 +53,13 @@ def counting_warp_syncs(calls: list[str]):
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--tasks", nargs="+", default=["crawler", "walker-hard"])
+  parser.add_argument("--tasks", nargs="+", choices=TASK_NAMES, default=["crawler", "walker-hard"])
   parser.add_argument("--num-worlds", type=int, default=4096)
   parser.add_argument("--warmup", type=int, default=20)
   parser.add_argument("--steps", type=int, default=300)
   parser.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
   args = parser.parse_args()
-  require_at_least(parser, args, steps=1)
+  require_at_least(parser, args, num_worlds=1, steps=1)
   min_warmup = MIN_WARMUP_STEP_GRAPH if args.step_graph else MIN_WARMUP
   if args.warmup < min_warmup:
     parser.error(

@@ -45,11 +45,12 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-from arg_checks import require_at_least  # noqa: E402
+from arg_checks import require_at_least, require_minibatch_fits  # noqa: E402
 
 from gecode_warp.config import PPOConfig, TrainConfig  # noqa: E402
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.ppo.bodygen import BodyGenPPO  # noqa: E402
+from gecode_warp.tasks import TASK_NAMES  # noqa: E402
 from gecode_warp.train import Trainer, add_pending, pending_totals  # noqa: E402
 
 
@@ -85,7 +86,7 @@ def epoch(ppo: BodyGenPPO) -> None:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--task", default="crawler")
+  parser.add_argument("--task", choices=TASK_NAMES, default="crawler")
   parser.add_argument("--num-worlds", type=int, default=4096)
   parser.add_argument("--device", default=default_device())
   parser.add_argument("--seed", type=int, default=0, help="seed of the env, the networks and the actions")
@@ -112,7 +113,8 @@ def main() -> None:
     "--compile", nargs="+", choices=["eager", "compiled"], default=["eager"], help="the update's network evaluations"
   )
   args = parser.parse_args()
-  require_at_least(parser, args, settle=0, warmup=0, epochs=1, interactions=1)
+  require_at_least(parser, args, num_worlds=1, settle=0, warmup=0, epochs=1, interactions=1, passes=1, minibatch=1)
+  require_minibatch_fits(parser, args)
   modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
   ppo_args = {"batch": args.batch, "minibatch": args.minibatch, "passes": args.passes}
   trainer = Trainer(

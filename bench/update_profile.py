@@ -37,13 +37,14 @@ from torch.utils.flop_counter import FlopCounterMode
 
 wp.config.log_level = wp.LOG_WARNING
 
-from arg_checks import require_at_least  # noqa: E402
+from arg_checks import require_at_least, require_minibatch_fits  # noqa: E402
 from profiler_time import self_us  # noqa: E402  (bench/ is on the script's path)
 
 from gecode_warp.config import PPOConfig  # noqa: E402
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.env import CoDesignEnv  # noqa: E402
 from gecode_warp.ppo.bodygen import Batch, BodyGenPPO  # noqa: E402
+from gecode_warp.tasks import TASK_NAMES  # noqa: E402
 
 
 def sync(device: torch.device) -> None:
@@ -148,7 +149,7 @@ def kernel_table(ppo: BodyGenPPO, mb: Batch, steps: int, top: int, layout: str, 
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--task", default="crawler")
+  parser.add_argument("--task", choices=TASK_NAMES, default="crawler")
   parser.add_argument("--num-worlds", type=int, default=4096)
   parser.add_argument("--device", default=default_device())
   parser.add_argument("--epochs", type=int, default=2, help="epochs collected before the batch is built")
@@ -162,7 +163,8 @@ def main() -> None:
   parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded", "packed"])
   parser.add_argument("--seed", type=int, default=0, help="seed of the env, the networks and the actions")
   args = parser.parse_args()
-  require_at_least(parser, args, epochs=1, steps=1, warmup=0, profile_steps=1, top=1)
+  require_at_least(parser, args, num_worlds=1, epochs=1, steps=1, warmup=0, profile_steps=1, top=1, minibatch=1)
+  require_minibatch_fits(parser, args)
   torch.manual_seed(args.seed)
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, seed=args.seed)
   env.reset()

@@ -113,6 +113,23 @@ USAGE_ERRORS = [
   ("design_commit", "bench_config", ["--commit-repeats", "-2"], "--commit-repeats must be at least 1, got -2"),
   # env_profile: no profiled step (the per-step times divide by them)
   ("env_profile", "profile_task", ["--steps", "0"], "--steps must be at least 1, got 0"),
+  # every script: a world count below 1, an unknown task and a minibatch larger than the batch are usage errors, not
+  # tracebacks of the env or PPOConfig
+  ("env_throughput", "bench_config", ["--num-worlds", "4", "0"], "--num-worlds must be at least 1, got 0"),
+  ("env_throughput", "bench_config", ["--tasks", "nope"], "argument --tasks: invalid choice: 'nope'"),
+  ("train_throughput", "Trainer", ["--num-worlds", "0"], "--num-worlds must be at least 1, got 0"),
+  ("train_throughput", "Trainer", ["--task", "nope"], "argument --task: invalid choice: 'nope'"),
+  ("train_throughput", "Trainer", ["--passes", "0"], "--passes must be at least 1, got 0"),
+  ("train_throughput", "Trainer", ["--batch", "40", "--minibatch", "64"], "--minibatch must be at most --batch (40)"),
+  ("update_profile", "CoDesignEnv", ["--num-worlds", "0"], "--num-worlds must be at least 1, got 0"),
+  ("update_profile", "CoDesignEnv", ["--task", "nope"], "argument --task: invalid choice: 'nope'"),
+  ("update_profile", "CoDesignEnv", ["--batch", "40", "--minibatch", "64"], "--minibatch must be at most --batch (40)"),
+  ("design_commit", "bench_config", ["--num-worlds", "0"], "--num-worlds must be at least 1, got 0"),
+  ("design_commit", "bench_config", ["--tasks", "nope"], "argument --tasks: invalid choice: 'nope'"),
+  ("env_profile", "profile_task", ["--num-worlds", "0"], "--num-worlds must be at least 1, got 0"),
+  ("env_profile", "profile_task", ["--tasks", "nope"], "argument --tasks: invalid choice: 'nope'"),
+  ("physics_capacity", "DesignSpace", ["--num-worlds", "0"], "--num-worlds must be at least 1, got 0"),
+  ("physics_capacity", "DesignSpace", ["--tasks", "nope"], "argument --tasks: invalid choice: 'nope'"),
 ]
 
 
