@@ -1,8 +1,10 @@
-"""Reading the files this package writes with `torch.save` (checkpoints, RAE encoders), with errors that name them."""
+"""The files this package writes with `torch.save` (checkpoints, RAE encoders): atomic writes, and reads with errors
+that name them."""
 
 from __future__ import annotations
 
 import hashlib
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -30,3 +32,16 @@ def load_saved(path: str | Path, keys: Sequence[str], kind: str, description: st
 def file_sha256(path: str | Path) -> str:
   """The SHA-256 hex digest of the file at `path` (a checkpoint records its encoder's)."""
   return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def save_atomic(obj, path: str | Path) -> Path:
+  """`torch.save(obj)` to `path` atomically and durably: a temporary file beside it, flushed to disk, then renamed
+  over it (a crash or power loss leaves the old file or the new one, never a part)."""
+  path = Path(path)
+  tmp = path.with_name(path.name + ".tmp")
+  with open(tmp, "wb") as f:
+    torch.save(obj, f)
+    f.flush()
+    os.fsync(f.fileno())
+  os.replace(tmp, path)
+  return path

@@ -31,7 +31,7 @@ from .morphogene.rae import load_encoder, read_encoder
 from .ppo.bodygen import BodyGenPPO
 from .ppo.gecode import GeCodePPO
 from .tasks import get_task, paper_variant
-from .torch_io import file_sha256, load_saved
+from .torch_io import file_sha256, load_saved, save_atomic
 
 CHECKPOINT = "checkpoint.pt"
 RESUME_FLAGS = ("interactions", "log_every", "checkpoint_every", "eval_every", "eval_episodes", "gecode.encoder")
@@ -222,14 +222,12 @@ class Trainer:
     self.epoch, self.interactions = state["epoch"], state["interactions"]
 
   def save(self) -> Path:
-    """Write the checkpoint atomically (temporary file + rename); rank 0 writes."""
+    """Write the checkpoint atomically (`save_atomic`); rank 0 writes."""
     state = self.state_dict()
     path = self.run_dir / CHECKPOINT
     if self.rank == 0:
       self.run_dir.mkdir(parents=True, exist_ok=True)
-      tmp = path.with_suffix(".tmp")
-      torch.save(state, tmp)
-      os.replace(tmp, path)
+      save_atomic(state, path)
     return path
 
   # ---------------------------------------------------------------------------------- training

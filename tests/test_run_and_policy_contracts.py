@@ -3,6 +3,7 @@ the limb-token networks (stage parameters, head initialisation, padding, packing
 
 import dataclasses
 import json
+import os
 import re
 import types
 
@@ -11,7 +12,7 @@ import torch
 import torch.utils.tensorboard
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from gecode_warp import DesignSpace, train
+from gecode_warp import DesignSpace, torch_io, train
 from gecode_warp.config import GeCodeConfig, PPOConfig, TrainConfig
 from gecode_warp.env import CoDesignEnv
 from gecode_warp.export import export_mjcf
@@ -251,20 +252,23 @@ def test_a_checkpoint_restores_every_normaliser(tmp_path):
 
 
 def test_checkpoints_are_written_atomically(tmp_path, short_cheetah, monkeypatch):
-  """`Trainer.save` creates its run directory; a write that fails midway leaves the previous checkpoint whole."""
+  """`Trainer.save` creates its run directory and flushes the new checkpoint to disk before it renames it over the old
+  one; a write that fails midway leaves the previous checkpoint whole."""
   trainer = Trainer(
     TrainConfig(task="cheetah", algo="bodygen", device="cpu", num_worlds=2, run_dir=str(tmp_path / "r"))
   )
   trainer.epoch = 5
+  synced = []
+  monkeypatch.setattr(torch_io.os, "fsync", lambda fd: synced.append(os.readlink(f"/proc/self/fd/{fd}")))
   path = trainer.save()
   assert path == tmp_path / "r" / CHECKPOINT and torch.load(path, weights_only=False)["epoch"] == 5
+  assert synced == [str(path) + ".tmp"]  # on disk before the rename
 
   def broken_save(state, f):
-    with open(f, "wb") as out:
-      out.write(b"partial")
+    f.write(b"partial")
     raise OSError("disk full")
 
-  monkeypatch.setattr(train.torch, "save", broken_save)
+  monkeypatch.setattr(torch, "save", broken_save)
   trainer.epoch = 6
   with pytest.raises(OSError, match="disk full"):
     trainer.save()

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,7 +30,7 @@ from torch import nn
 
 from ..config import _COUNT, _NON_NEGATIVE, _POSITIVE, _check, _help
 from ..design import DesignSpace
-from ..torch_io import load_saved
+from ..torch_io import load_saved, save_atomic
 from .data import MORPH_DIM, MorphologyDataset, TreeDistanceTable
 from .trees import tree_edit_distance
 
@@ -434,7 +433,7 @@ class MorphologyEncoder(nn.Module):
 
 
 def save_encoder(path: str | Path, model: RAE, cfg: RAEConfig, task: str) -> Path:
-  """Write the encoder of `model` with its config and task to `path` atomically (temporary file + rename)."""
+  """Write the encoder of `model` with its config and task to `path` atomically (`save_atomic`)."""
   path = Path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   payload = {
@@ -443,10 +442,7 @@ def save_encoder(path: str | Path, model: RAE, cfg: RAEConfig, task: str) -> Pat
     "config": dataclasses.asdict(cfg),
     "encoder": {k: v.detach().cpu() for k, v in model.encoder.state_dict().items()},
   }
-  tmp = path.with_name(path.name + ".tmp")
-  torch.save(payload, tmp)
-  os.replace(tmp, path)
-  return path
+  return save_atomic(payload, path)
 
 
 ENCODER_KEYS = ("task", "num_slots", "config", "encoder")
