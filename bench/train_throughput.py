@@ -69,8 +69,8 @@ def dynamo_graphs() -> int:
 
 
 def log_transfer(stats: dict[str, torch.Tensor], losses: dict[str, torch.Tensor]) -> dict[str, float]:
-  """The logging work of one epoch of `Trainer.train` with `log_every` 1: the window's sums, then their one host
-  transfer."""
+  """The logging work of one epoch of `Trainer.train` with `log_every` 1: the window's sums and counts, then their one
+  host transfer."""
   pending: dict[str, torch.Tensor] = {}
   add_pending(pending, {**stats, **losses})
   return pending_totals(pending)

@@ -428,6 +428,11 @@ def _load_checkpoint(path: Path) -> dict:
   return load_saved(path, CHECKPOINT_KEYS, "checkpoint", "a gecode_warp training checkpoint", weights_only=False)
 
 
+def _gecode_flags(given: set[str]) -> set[str]:
+  """The --gecode.* flags among `given` (a BodyGen run would ignore them)."""
+  return {name for name in given if name.startswith("gecode.")}
+
+
 def _check_flags(values: dict, given: set[str]) -> None:
   """Reject flags the command does not take, before the config is built from the others' defaults: with --resume or
   --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, --device), with --algo bodygen the --gecode.* flags (a
@@ -439,7 +444,7 @@ def _check_flags(values: dict, given: set[str]) -> None:
         f"--{mode} runs the checkpoint's saved config: with it only {_flags({*free, 'device'})} may be given, not "
         f"{_flags(fixed)}"
       )
-  ignored = {name for name in given if name.startswith("gecode.")}
+  ignored = _gecode_flags(given)
   if values["algo"] == "bodygen" and ignored and values["resume"] is None and values["eval"] is None:
     raise ValueError(f"--algo bodygen has no Morphogenes: {_flags(ignored)} would be ignored")
 
@@ -523,7 +528,7 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
     make_dir(run_dir, "--run-dir")
     return resolved, None
   saved = _saved_config(state, **changes)
-  ignored = {name for name in given if name.startswith("gecode.")}
+  ignored = _gecode_flags(given)
   if saved.algo == "bodygen" and ignored:
     raise ValueError(f"the run of {source} is BodyGen's, which has no Morphogenes: {_flags(ignored)} would be ignored")
   merged = _with_fields(saved, cfg, free & given)
