@@ -76,6 +76,23 @@ def usage_error(module, heavy: str, monkeypatch, capsys, *argv) -> str:
   return capsys.readouterr().err
 
 
+def counted_env(base: type, envs: list) -> type:
+  """A subclass of the env class `base` whose instances count their steps (`steps`), keep their keyword arguments
+  (`kwargs`) and append themselves to `envs`."""
+
+  class CountedEnv(base):
+    def __init__(self, *args, **kwargs):
+      super().__init__(*args, **kwargs)
+      self.steps, self.kwargs = 0, kwargs
+      envs.append(self)
+
+    def step(self, actions):
+      self.steps += 1
+      return super().step(actions)
+
+  return CountedEnv
+
+
 def table_lines(out: str) -> list[list[str]]:
   """The cells of the markdown table lines (those starting with `|`) of `out`."""
   return table_cells("\n".join(line for line in out.splitlines() if line.startswith("|")))
@@ -1043,16 +1060,6 @@ def test_env_profile_table(monkeypatch, capsys):
   long_name = "k" * 100
   profiles, envs = [], []
 
-  class CountedEnv(ep.CoDesignEnv):
-    def __init__(self, *args, **kwargs):
-      super().__init__(*args, **kwargs)
-      self.steps, self.kwargs = 0, kwargs
-      envs.append(self)
-
-    def step(self, actions):
-      self.steps += 1
-      return super().step(actions)
-
   def profiled(fn, cuda):
     before = envs[0].steps
     fn()
@@ -1061,7 +1068,7 @@ def test_env_profile_table(monkeypatch, capsys):
       return Counter({"a": 600.0, "b": 200.0, "c": 80.0, long_name: 120.0})
     return Counter({"a": 250.0, "d": 30.0})
 
-  monkeypatch.setattr(ep, "CoDesignEnv", CountedEnv)
+  monkeypatch.setattr(ep, "CoDesignEnv", counted_env(ep.CoDesignEnv, envs))
   monkeypatch.setattr(ep, "profiled", profiled)
   argv = ["--device", "cpu", "--tasks", "crawler", "--num-worlds", 8, "--warmup", 3, "--steps", 2, "--top", 3]
   out = run_main(ep, monkeypatch, capsys, *argv, "--seed", 4)
@@ -1108,18 +1115,8 @@ def test_physics_capacity_table(monkeypatch, capsys):
   assert (space.num_slots, compile_slot_model(space).nv) == (29, 34)
   envs = []
 
-  class CountedEnv(pc.CoDesignEnv):
-    def __init__(self, *args, **kwargs):
-      super().__init__(*args, **kwargs)
-      self.steps, self.kwargs = 0, kwargs
-      envs.append(self)
-
-    def step(self, actions):
-      self.steps += 1
-      return super().step(actions)
-
   times = iter([1.5, 0.75])
-  monkeypatch.setattr(pc, "CoDesignEnv", CountedEnv)
+  monkeypatch.setattr(pc, "CoDesignEnv", counted_env(pc.CoDesignEnv, envs))
   monkeypatch.setattr(pc, "step_ms", lambda env: next(times))
   out = run_main(pc, monkeypatch, capsys, "--tasks", "crawler", "--num-worlds", 4, "--device", "cpu")
   assert [e.kwargs for e in envs] == [
