@@ -15,41 +15,72 @@ NORMS = ("obs_norm", "design_scale", "control_scale")
 cuda_only = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a CUDA device")
 
 
+def _step_outputs(env: CoDesignEnv, actions: EnvActions) -> tuple[dict, dict]:
+  """One step's discrete outputs and float outputs (each [N, ...]) of `env`."""
+  obs, reward, terminated, truncated, info = env.step(actions)
+  exact = {"limb_valid": obs.limb_valid, "stage": obs.stage, "terminated": terminated, "truncated": truncated}
+  exact |= {k: info[k] for k in ("episode_done", "design_committed")}
+  close = {"reward": reward, "limb_obs": obs.limb_obs, "qpos": env.qpos, "qvel": env.qvel}
+  return exact, close | {"episode_return": info["episode_return"]}
+
+
+def _world_gap(a: dict, b: dict) -> torch.Tensor:
+  """[N] largest absolute difference of any float output between two steps' results."""
+  return torch.stack([(a[k] - b[k]).abs().reshape(len(a[k]), -1).amax(1) for k in a]).amax(0)
+
+
 @cuda_only
 @pytest.mark.parametrize("task", ["crawler", "stepper"])
 def test_graphed_env_step_matches_eager(task):
   """40 steps (design commits, resets, terminations) of the step graph against the same env stepped eagerly.
 
   mujoco_warp's GPU step is not bitwise reproducible (contact order and solver sums follow atomics), and contact
-  dynamics would grow those last-bit differences over a trajectory. So before every step the graphed env loads the
-  eager env's whole state (physics, stages, counters, designs, model rows, RNG; in place, as the graph needs); both
-  then take the same actions, and one step's results must agree: discrete outputs exactly, floats to 1e-3. A graph
-  that replays stale inputs, skips a reset or repeats random draws fails this at once.
+  dynamics would grow those last-bit differences over a trajectory. So before every step the graphed env and a second
+  eager env load the first eager env's whole state (physics, stages, counters, designs, model rows, RNG; in place, as
+  the graph needs); all three then take the same actions. Discrete outputs must agree exactly. A float output more
+  than 1e-3 off the first eager env's marks a world-step as off: the graphed env may have no more of those than twice
+  the second eager env's, plus 10 (of 5,120). Crawler's eager steps agree to 3e-5; on stepping terrain contacts make
+  a few world-steps differ even between two eager envs (0.4 in qvel, in 8 of 40 steps, seen on an H100), and the graph's
+  differ as often. A graph that replays stale inputs, skips a reset or repeats random draws puts a whole step off.
   """
   n = 128
   graphed = CoDesignEnv(task, n, device="cuda", seed=1, step_graph=True)
-  eager = CoDesignEnv(task, n, device="cuda", seed=1, cuda_graph=False)
+  eager, twin = (CoDesignEnv(task, n, device="cuda", seed=1, cuda_graph=False) for _ in range(2))
   gen = torch.Generator(device="cuda").manual_seed(0)
   eager.reset()
+  off = torch.zeros(2, dtype=torch.int64, device="cuda")  # world-steps off: graphed env, second eager env
   for t in range(40):
-    graphed.load_state_dict(eager.state_dict())
+    state = eager.state_dict()
+    graphed.load_state_dict(state)
+    twin.load_state_dict(state)
     actions = EnvActions(
       topology=torch.randint(0, 3, (n, graphed.num_limbs), device="cuda", generator=gen),
       attributes=0.3 * (2 * torch.rand(n, graphed.num_limbs, 5, device="cuda", generator=gen) - 1),
       control=2 * torch.rand(n, graphed.num_limbs, device="cuda", generator=gen) - 1,
     )
-    (obs_g, *out_g, info_g), (obs_e, *out_e, info_e) = graphed.step(actions), eager.step(actions)
-    exact = {"limb_valid": (obs_g.limb_valid, obs_e.limb_valid), "stage": (obs_g.stage, obs_e.stage)}
-    exact |= {"terminated": (out_g[1], out_e[1]), "truncated": (out_g[2], out_e[2])}
-    exact |= {k: (info_g[k], info_e[k]) for k in ("episode_done", "design_committed")}
-    close = {"reward": (out_g[0], out_e[0]), "limb_obs": (obs_g.limb_obs, obs_e.limb_obs)}
-    close |= {"qpos": (graphed.qpos, eager.qpos), "qvel": (graphed.qvel, eager.qvel)}
-    close |= {"episode_return": (info_g["episode_return"], info_e["episode_return"])}
-    for key, (a, b) in exact.items():
-      assert torch.equal(a, b), f"step {t}: {key}"
-    for key, (a, b) in close.items():
-      torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3, msg=lambda m, t=t, key=key: f"step {t}: {key}: {m}")
+    (exact_g, close_g), (_, close_t), (exact_e, close_e) = (
+      _step_outputs(env, actions) for env in (graphed, twin, eager)
+    )
+    for key, value in exact_g.items():
+      assert torch.equal(value, exact_e[key]), f"step {t}: {key}"
+    off += torch.stack([(_world_gap(close, close_e) > 1e-3).sum() for close in (close_g, close_t)])
+  graph_off, twin_off = off.tolist()
+  assert twin_off <= 0.05 * 40 * n, f"{twin_off} of {40 * n} world-steps differ between two eager envs"
+  assert graph_off <= 2 * twin_off + 10, f"{graph_off} world-steps off with the graph, {twin_off} between eager envs"
   assert graphed._step_graph is not None and eager._step_graph is None
+
+
+def _without_key_bias(name: str, param: torch.Tensor) -> torch.Tensor:
+  """`param`, less the key third of an attention map's bias (`...qkv.bias`).
+
+  The key bias adds one constant to all of a query's scores, so softmax makes its true gradient 0 and its Adam steps
+  follow the gradient's rounding noise alone. Compiled kernels round otherwise than eager ones, and those ±lr steps
+  then differ (2 of a map's 192 bias entries by 1.9e-4 after two updates, seen on an H100).
+  """
+  if not name.endswith("qkv.bias"):
+    return param
+  width = param.shape[0] // 3
+  return torch.cat([param[:width], param[2 * width :]])
 
 
 @cuda_only
@@ -70,9 +101,7 @@ def test_graphed_update_matches_eager(learner, algo, pack_rows, bf16, compiled):
   cfg = PPOConfig(
     batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows, bf16_autocast=bf16, compile=compiled
   )
-  tol = (
-    {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}
-  )  # a last-bit atomics difference can flip a bf16 rounding
+  tol = {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}  # atomics can flip a bf16 rounding
   torch.manual_seed(0)
   graphed = learner(algo, env, cfg)
   eager = learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False, compile=False))
@@ -88,9 +117,8 @@ def test_graphed_update_matches_eager(learner, algo, pack_rows, bf16, compiled):
       results.append(ppo.update(batch))
     for key, value in results[0].items():
       torch.testing.assert_close(value, results[1][key], msg=key, **tol)
-    for a, b in zip(graphed.policy.parameters(), eager.policy.parameters(), strict=True):
-      torch.testing.assert_close(a, b, **tol)
-    for a, b in zip(graphed.critic.parameters(), eager.critic.parameters(), strict=True):
-      torch.testing.assert_close(a, b, **tol)
+    for net in ("policy", "critic"):
+      for (name, a), b in zip(getattr(graphed, net).named_parameters(), getattr(eager, net).parameters(), strict=True):
+        torch.testing.assert_close(_without_key_bias(name, a), _without_key_bias(name, b), msg=name, **tol)
   control = 2
   assert control in graphed.graphs.graphs and graphed.graphs.warmed[control] == WARMUP

@@ -19,6 +19,11 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn.attention import SDPBackend, sdpa_kernel
+
+# cuDNN's fused attention is left out: on torch 2.11 (H100) it fails at run time ("mha_graph.execute ... is_good()")
+# on the critic's batch-wide bf16 root attention; the memory-efficient kernel takes the additive bias instead.
+_SDPA_BACKENDS = [SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]
 
 
 class _Block(nn.Module):
@@ -62,7 +67,8 @@ class _Block(nn.Module):
     valid key at all gets finite (uniform) weights instead of NaN.
     """
     bias = torch.zeros_like(key_padding, dtype=q.dtype).masked_fill(key_padding, torch.finfo(q.dtype).min)
-    out = nn.functional.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None], bias[:, None, None, :])
+    with sdpa_kernel(_SDPA_BACKENDS):
+      out = nn.functional.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None], bias[:, None, None, :])
     return out[:, 0]
 
 
