@@ -101,12 +101,14 @@ class PPOConfig:
     "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only)", default=True
   )
   pack_rows: bool = _help(
-    "run the update's per-row transformer layers on valid limb rows only (same numbers; opt-in until timed on a GPU)",
-    default=False,
+    "run the update's per-row transformer layers on valid limb rows only (same numbers; the update 1.2x as fast on an"
+    " H100; --no-ppo.pack-rows runs them padded)",
+    default=True,
   )
   bf16_autocast: bool = _help(
     "run the policy and critic networks under bfloat16 autocast (rollout, batch values and update; log-probabilities,"
-    " losses, parameters and optimiser states stay float32; opt-in until timed on a GPU)",
+    " losses, parameters and optimiser states stay float32; opt-in: on an H100 its gain was within the run-to-run"
+    " spread)",
     default=False,
   )
   compile: bool = _help(
@@ -183,9 +185,10 @@ class TrainConfig:
   )
   num_worlds: int | None = _help("parallel worlds (default: 4096 on CUDA, 16 on CPU)", default=None)
   device: str | None = _help("torch device (default: cuda if available, else cpu)", default=None)
-  step_graph: bool = _help(
-    "replay each env step from one CUDA graph (CUDA only, not TerrainCrosser; opt-in until checked on a GPU)",
-    default=False,
+  step_graph: bool | None = _help(
+    "replay each env step from one CUDA graph, with the eager step's numbers (default: on with CUDA, but for"
+    " TerrainCrosser, whose reset lift syncs with the host; --no-step-graph steps eagerly)",
+    default=None,
   )
   nconmax: int | None = _help(
     "contacts per world the physics holds (default: slots + 16); raise it if the log reports physics overflows",

@@ -35,19 +35,24 @@ from .torch_io import file_sha256, load_saved, save_atomic
 
 CHECKPOINT = "checkpoint.pt"
 RESUME_FLAGS = ("interactions", "log_every", "checkpoint_every", "eval_every", "eval_episodes", "gecode.encoder")
-"""The fields a resumed run takes from its command line (besides --device); the rest is its saved config."""
+"""The fields a resumed run takes from its command line (besides `MACHINE_FLAGS`); the rest is its saved config."""
 EVAL_FLAGS = ("eval_episodes", "gecode.encoder")
-"""The fields an evaluation takes from its command line (besides --device)."""
+"""The fields an evaluation takes from its command line (besides `MACHINE_FLAGS`)."""
+MACHINE_FLAGS = ("device", "step_graph")
+"""The fields of how a run executes, not what it computes: a resumed or evaluated run takes them from its command line
+(not given: the device it trained on, or the default device for an evaluation; the step graph wherever available)."""
 
 
 def resolve(cfg: TrainConfig) -> TrainConfig:
-  """Fill the defaults: CUDA if available, else CPU with a small world count; GeCode's encoder path (checked: a
-  readable encoder of the task)."""
+  """Fill the defaults: CUDA if available, else CPU with a small world count; the step graph on CUDA where the task
+  allows it; GeCode's encoder path (checked: a readable encoder of the task)."""
   device = cfg.device or default_device()
   simulation_device(device)  # ValueError names a device the env cannot run on
-  if cfg.step_graph and not device.startswith("cuda"):
+  cuda = device.startswith("cuda")
+  if cfg.step_graph and not cuda:
     raise ValueError(f"--step-graph replays the env step from a CUDA graph: it needs a CUDA device, not {device}")
-  worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if device.startswith("cuda") else 16)
+  step_graph = cfg.step_graph if cfg.step_graph is not None else cuda and get_task(cfg.task).lift_step is None
+  worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if cuda else 16)
   gecode = cfg.gecode
   if cfg.algo == "gecode":
     encoder = gecode.encoder or f"runs/rae/{cfg.task}/encoder.pt"
@@ -61,7 +66,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if trained_on != cfg.task:
       raise ValueError(f"the encoder {encoder} was trained on {trained_on!r}, this run trains {cfg.task!r}")
     gecode = dataclasses.replace(gecode, encoder=encoder)
-  return dataclasses.replace(cfg, device=device, num_worlds=worlds, gecode=gecode)
+  return dataclasses.replace(cfg, device=device, step_graph=step_graph, num_worlds=worlds, gecode=gecode)
 
 
 def add_pending(pending: dict[str, torch.Tensor], values: dict[str, torch.Tensor]) -> None:
@@ -435,13 +440,13 @@ def _gecode_flags(given: set[str]) -> set[str]:
 
 def _check_flags(values: dict, given: set[str]) -> None:
   """Reject flags the command does not take, before the config is built from the others' defaults: with --resume or
-  --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, --device), with --algo bodygen the --gecode.* flags (a
+  --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, `MACHINE_FLAGS`), with --algo bodygen the --gecode.* flags (a
   resumed or evaluated run's algorithm is its checkpoint's: `_finish` checks those)."""
   for mode, free in (("resume", RESUME_FLAGS), ("eval", EVAL_FLAGS)):
-    fixed = given - set(free) - {"resume", "eval", "device"}
+    fixed = given - set(free) - {"resume", "eval", *MACHINE_FLAGS}
     if values[mode] is not None and fixed:
       raise ValueError(
-        f"--{mode} runs the checkpoint's saved config: with it only {_flags({*free, 'device'})} may be given, not "
+        f"--{mode} runs the checkpoint's saved config: with it only {_flags({*free, *MACHINE_FLAGS})} may be given, not "
         f"{_flags(fixed)}"
       )
   ignored = _gecode_flags(given)
@@ -480,9 +485,9 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
   """The run's resolved config and the checkpoint it resumes or evaluates (None for a new run).
 
   A new run needs a run directory without another run's checkpoint or config (it is created here). A resumed run keeps
-  its saved config but for `RESUME_FLAGS` and --device given with --resume (its --interactions must exceed those
+  its saved config but for `RESUME_FLAGS` and `MACHINE_FLAGS` given with --resume (its --interactions must exceed those
   done, its ranks must be those it trained on), and writes to the directory it was resumed from; an evaluation uses
-  the saved config but for `EVAL_FLAGS`, with --eval-episodes worlds, on --device (default: cuda if available). Both
+  the saved config but for `EVAL_FLAGS` and `MACHINE_FLAGS`, with --eval-episodes worlds. Both
   need the encoder a GeCode run trained with (--gecode.encoder: that file at another path). An evaluation runs in one
   process (under torchrun every rank would evaluate and export).
   """
@@ -527,7 +532,7 @@ def _finish(cfg: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict | None
       )
     make_dir(run_dir, "--run-dir")
     return resolved, None
-  saved = _saved_config(state, **changes)
+  saved = _saved_config(state, **changes, step_graph=cfg.step_graph)
   ignored = _gecode_flags(given)
   if saved.algo == "bodygen" and ignored:
     raise ValueError(f"the run of {source} is BodyGen's, which has no Morphogenes: {_flags(ignored)} would be ignored")

@@ -47,13 +47,13 @@ def learner():
 @pytest.fixture
 def twin_learners():
   """`make(algo="bodygen", **changes)` -> (env, reference, variant): two learners (see `learner`) on one fresh
-  Crawler env of 8 worlds (batch 160, minibatch 32, 2 passes), the variant's `PPOConfig` with `changes`, both with
-  the reference's networks."""
+  Crawler env of 8 worlds (batch 160, minibatch 32, 2 passes, padded rows), the variant's `PPOConfig` with `changes`,
+  both with the reference's networks."""
 
   def make(algo="bodygen", **changes):
     env = CoDesignEnv("crawler", 8, seed=0)
     env.reset()
-    cfg = PPOConfig(batch=160, minibatch=32, passes=2)
+    cfg = PPOConfig(batch=160, minibatch=32, passes=2, pack_rows=False)
     torch.manual_seed(0)
     reference = _learner(algo, env, cfg)
     variant = _learner(algo, env, dataclasses.replace(cfg, **changes))

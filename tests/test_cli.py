@@ -111,7 +111,7 @@ def test_range_boundaries_are_accepted(cls, argv, name, value):
     ({"matmul": "medium"}, "TrainConfig.matmul must be one of highest, high, got 'medium'"),
     ({"num_worlds": True}, "TrainConfig.num_worlds must be None or an integer, got True"),
     ({"seed": 1.5}, "TrainConfig.seed must be an integer, got 1.5"),
-    ({"step_graph": 1}, "TrainConfig.step_graph must be a bool, got 1"),
+    ({"step_graph": 1}, "TrainConfig.step_graph must be None or a bool, got 1"),
     ({"run_dir": None}, "TrainConfig.run_dir must be a string, got None"),
     ({"step_graph": True, "task": "terraincrosser"}, "TrainConfig.step_graph is not available for terraincrosser"),
     # the type is checked before the range rule: a string is named, not compared (`"4" >= 1`)
@@ -170,11 +170,12 @@ def test_learning_defaults_are_the_papers_table():
     assert (genes.num_genes, genes.tau_sim, genes.lambda_hit, genes.eta) == (5, 0.4, 1000.0, 0.1)
     assert (genes.min_hits, genes.top_n, genes.temperature) == (5, 5, 1.0)
   # README: GeCode is the default algorithm, evaluation every 100 epochs, CUDA-graphed minibatch steps unless
-  # --no-ppo.cuda-graphs, the ablation flags --no-gecode.gene2body --no-gecode.gene2brain --gecode.direct-concat
+  # --no-ppo.cuda-graphs, packed rows unless --no-ppo.pack-rows, the step graph wherever available (resolved by
+  # train.resolve), the ablation flags --no-gecode.gene2body --no-gecode.gene2brain --gecode.direct-concat
   # --no-gecode.gene-update (so on, on, off, on); the paper's 50 M interactions (1000 epochs of 50 000)
   cfg = TrainConfig()
   assert (cfg.algo, cfg.eval_every, cfg.interactions) == ("gecode", 100, 50_000_000)
-  assert (cfg.ppo.cuda_graphs, cfg.paper_variant, cfg.step_graph) == (True, False, False)
+  assert (cfg.ppo.cuda_graphs, cfg.ppo.pack_rows, cfg.paper_variant, cfg.step_graph) == (True, True, False, None)
   genes = cfg.gecode
   assert (genes.gene2body, genes.gene2brain, genes.direct_concat, genes.gene_update) == (True, True, False, True)
 

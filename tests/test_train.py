@@ -213,7 +213,10 @@ def test_resume_and_eval_refuse_flags_they_would_ignore(tmp_path, capsys):
   run = tmp_path / "run"
   main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "0"])
   capsys.readouterr()
-  free = "--checkpoint-every, --device, --eval-episodes, --eval-every, --gecode.encoder, --interactions, --log-every"
+  free = (
+    "--checkpoint-every, --device, --eval-episodes, --eval-every, --gecode.encoder, --interactions, --log-every,"
+    " --step-graph"
+  )
   for argv, message in [
     (
       ["--resume", str(run), "--task", "walker-hard", "--ppo.clip", "0.1"],
@@ -221,7 +224,7 @@ def test_resume_and_eval_refuse_flags_they_would_ignore(tmp_path, capsys):
     ),
     (
       ["--eval", str(run / CHECKPOINT), "--seed", "4"],
-      "only --device, --eval-episodes, --gecode.encoder may be given, not --seed",
+      "only --device, --eval-episodes, --gecode.encoder, --step-graph may be given, not --seed",
     ),
     # reported as a flag --resume does not take, not as the default minibatch (2048) the batch would then break
     (["--resume", str(run), "--ppo.batch", "500"], f"only {free} may be given, not --ppo.batch"),
@@ -229,6 +232,38 @@ def test_resume_and_eval_refuse_flags_they_would_ignore(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
       main(argv)
     assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+  ("task", "device", "flag", "expected"),
+  [
+    ("crawler", "cuda", None, True),
+    ("terraincrosser", "cuda", None, False),  # its reset lift syncs with the host
+    ("crawler", "cuda", False, False),
+    ("crawler", "cpu", None, False),
+  ],
+)
+def test_the_step_graph_is_on_with_cuda_where_the_task_allows_it(monkeypatch, task, device, flag, expected):
+  monkeypatch.setattr(train_module, "simulation_device", lambda name: torch.device(name))  # no GPU needed to resolve
+  cfg = resolve(TrainConfig(task=task, algo="bodygen", device=device, step_graph=flag))
+  assert cfg.step_graph is expected
+
+
+def test_resume_and_eval_take_the_step_graph_from_their_command_line(tmp_path, capsys):
+  """A GPU run saves step_graph True; resumed or evaluated on the CPU, the step graph is resolved again (off), and
+  --step-graph asked for there is the CPU's usage error."""
+  run = tmp_path / "run"
+  main(ARGS + ["--interactions", "60", "--run-dir", str(run), "--eval-every", "0"])
+  state = torch.load(run / CHECKPOINT, weights_only=False)
+  state["config"]["step_graph"] = True
+  torch.save(state, run / CHECKPOINT)
+  for cfg, given in [
+    (TrainConfig(resume=str(run), interactions=120), {"resume", "interactions"}),
+    (TrainConfig(eval=str(run / CHECKPOINT), device="cpu"), {"eval", "device"}),
+  ]:
+    assert train._finish(cfg, given)[0].step_graph is False
+    with pytest.raises(ValueError, match="--step-graph replays the env step from a CUDA graph"):
+      train._finish(dataclasses.replace(cfg, step_graph=True), given | {"step_graph"})
 
 
 def test_finished_runs_and_foreign_files_are_usage_errors(tmp_path, capsys):

@@ -22,7 +22,8 @@ from torch import nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
 
 # cuDNN's fused attention is left out: on torch 2.11 (H100) it fails at run time ("mha_graph.execute ... is_good()")
-# on the critic's batch-wide bf16 root attention; the memory-efficient kernel takes the additive bias instead.
+# for bf16 batches as large as the critic's batch-wide root attention (53,000 robots; 70,000 fail alone too); the
+# memory-efficient kernel takes the additive bias instead.
 _SDPA_BACKENDS = [SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION, SDPBackend.MATH]
 
 
