@@ -67,7 +67,7 @@ class DesignConstants:
     ints = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=int, device=self.wp_device)  # noqa: E731
     rows = np.repeat(np.arange(mjm.nv), mjm.M_rownnz)
     self._m_rows, self._m_cols = ints(rows), ints(mjm.M_colind[: len(rows)])
-    self._work = wp.zeros((num_worlds, mjm.nv, mjm.nv), dtype=wp.float64, device=self.wp_device)
+    self._work = wp.zeros((mjm.nv, mjm.nv, num_worlds), dtype=wp.float64, device=self.wp_device)
     self._minv = wp.zeros((num_worlds, mjm.nv, mjm.nv), dtype=float, device=self.wp_device)
     self._bodies, self._geoms = ints(bodies), ints(geoms)
     self._body_dofs = ints(_body_dofs(mjm, bodies))

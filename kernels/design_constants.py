@@ -54,40 +54,41 @@ def mass_matrix_inverse(
 ):
   """Launch dim N. Entry e of M's lower triangle (`m_cols[e] <= m_rows[e]`) holds `m_values[world, e]`.
 
-  `work` [N, nv, nv] float64 is scratch for the lower triangle: M, then its Cholesky factor L in place, then L^-1 in
-  place (column by column, each column top-down, so every entry read still holds L); M^-1 = L^-T L^-1."""
+  `work` [nv, nv, N] float64 is scratch for the lower triangle: M, then its Cholesky factor L in place, then L^-1 in
+  place (column by column, each column top-down, so every entry read still holds L); M^-1 = L^-T L^-1. The world is
+  its last axis, so the threads of a warp (neighbouring worlds) read and write neighbouring addresses."""
   world = wp.tid()
   if mask[world] == 0:
     return
-  nv = work.shape[1]
+  nv = work.shape[0]
   for i in range(nv):
     for j in range(i + 1):
-      work[world, i, j] = wp.float64(0.0)
+      work[i, j, world] = wp.float64(0.0)
   for e in range(m_rows.shape[0]):
-    work[world, m_rows[e], m_cols[e]] = wp.float64(m_values[world, e])
+    work[m_rows[e], m_cols[e], world] = wp.float64(m_values[world, e])
   for j in range(nv):
-    diag = work[world, j, j]
+    diag = work[j, j, world]
     for k in range(j):
-      diag -= work[world, j, k] * work[world, j, k]
+      diag -= work[j, k, world] * work[j, k, world]
     diag = wp.sqrt(diag)
-    work[world, j, j] = diag
+    work[j, j, world] = diag
     for i in range(j + 1, nv):
-      acc = work[world, i, j]
+      acc = work[i, j, world]
       for k in range(j):
-        acc -= work[world, i, k] * work[world, j, k]
-      work[world, i, j] = acc / diag
+        acc -= work[i, k, world] * work[j, k, world]
+      work[i, j, world] = acc / diag
   for j in range(nv):
-    work[world, j, j] = wp.float64(1.0) / work[world, j, j]
+    work[j, j, world] = wp.float64(1.0) / work[j, j, world]
     for i in range(j + 1, nv):
       acc = wp.float64(0.0)
       for k in range(j, i):
-        acc += work[world, i, k] * work[world, k, j]
-      work[world, i, j] = -acc / work[world, i, i]
+        acc += work[i, k, world] * work[k, j, world]
+      work[i, j, world] = -acc / work[i, i, world]
   for a in range(nv):
     for b in range(a + 1):
       acc = wp.float64(0.0)
       for k in range(a, nv):
-        acc += work[world, k, a] * work[world, k, b]
+        acc += work[k, a, world] * work[k, b, world]
       minv_out[world, a, b] = float(acc)
       minv_out[world, b, a] = float(acc)
 

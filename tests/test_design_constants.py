@@ -18,7 +18,7 @@ def test_mass_matrix_inverse_matches_torch_and_skips_masked_worlds():
   values = mass[:, rows, cols].astype(np.float32)
   mask = np.array([1, 0, 1, 1, 0], dtype=np.int32)
   ints = lambda x: wp.array(x.astype(np.int32), dtype=int, device="cpu")  # noqa: E731
-  work = wp.full((n, nv, nv), 7.0, dtype=wp.float64, device="cpu")  # stale scratch must not leak in
+  work = wp.full((nv, nv, n), 7.0, dtype=wp.float64, device="cpu")  # stale scratch must not leak in
   out = wp.full((n, nv, nv), -1.0, dtype=float, device="cpu")
   wp.launch(
     k.mass_matrix_inverse,
