@@ -12,8 +12,8 @@ No `.item()`, `.cpu()` or Python loop over worlds or limbs runs in `reset`/`step
 commits are masked fixed-size launches (`DesignConstants`). On CUDA the physics substeps replay
 from a CUDA graph. With `step_graph=True` the whole step (physics substeps, our kernels, the
 design commit, resets) is one CUDA graph instead, captured at the third step after two eager
-warm-up steps and replayed on static action buffers; it is opt-in until a GPU run has checked it
-against the eager step (`tests/test_cuda_graphs.py`). TerrainCrosser's raise-until-clear lift is
+warm-up steps and replayed on static action buffers. It matches the eager step on an H100
+(`tests/test_cuda_graphs.py`); the trainer turns it on with CUDA, the env only when asked. TerrainCrosser's raise-until-clear lift is
 a device loop whose condition is read on the host after each iteration (`graphs.DeviceLoop`, one
 synchronisation per iteration), because its collision body is not known to be allocation-free; its step always
 runs eagerly around the physics graph.
@@ -145,7 +145,7 @@ class CoDesignEnv:
     seed: seed of the reset noise.
     cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
     step_graph: replay the whole step from one CUDA graph instead (a ValueError without CUDA and
-      `cuda_graph`, and for TerrainCrosser, whose lift syncs); opt-in until checked on a GPU.
+      `cuda_graph`, and for TerrainCrosser, whose lift syncs); off unless asked (`TrainConfig` turns it on).
     nconmax, njmax: contact (pooled) and constraint-row capacity per world (see `SupersetModel`).
   """
 
