@@ -64,6 +64,31 @@ def twin_learners():
   return make
 
 
+def _without_key_bias(name: str, param: torch.Tensor) -> torch.Tensor:
+  """`param`, less the key third of an attention map's bias (`...qkv.bias`)."""
+  if not name.endswith("qkv.bias"):
+    return param
+  width = param.shape[0] // 3
+  return torch.cat([param[:width], param[2 * width :]])
+
+
+@pytest.fixture
+def assert_same_networks():
+  """`check(a, b, **tol)`: the policy and critic parameters of learners a and b agree (`assert_close` with `tol`),
+  all but the key third of each attention map's bias. The key bias adds one constant to all of a query's scores, so
+  softmax makes its true gradient 0 and its Adam steps follow the gradient's rounding noise alone: any other order of
+  float sums (compiled kernels, packed rows) moves it by up to about the learning rate (1.9e-4 after two updates, seen
+  on an H100; 1.5e-5 on the CPU with packed rows)."""
+
+  def check(a, b, **tol):
+    for net in ("policy", "critic"):
+      for (name, x), y in zip(getattr(a, net).named_parameters(), getattr(b, net).parameters(), strict=True):
+        got, want = _without_key_bias(name, y), _without_key_bias(name, x)
+        torch.testing.assert_close(got, want, msg=lambda m, key=f"{net}.{name}": f"{key}: {m}", **tol)
+
+  return check
+
+
 @pytest.fixture
 def twin_update():
   """`run(reference, variant, seed=0)` -> (batch, reference losses, variant losses): one rollout of the reference and

@@ -6,7 +6,7 @@ from torch._dynamo.utils import counters
 
 
 @pytest.mark.parametrize("algo", ["bodygen", "gecode"])
-def test_compiled_update_matches_eager(twin_learners, twin_update, algo):
+def test_compiled_update_matches_eager(twin_learners, twin_update, assert_same_networks, algo):
   """One update of crawler (design and control minibatches, some mixed, rows packed) compiled against eager; GeCode's
   evaluations carry the AdaConcat conditions."""
   torch._dynamo.reset()
@@ -17,6 +17,4 @@ def test_compiled_update_matches_eager(twin_learners, twin_update, algo):
   assert not counters["graph_break"]
   for key, value in expected.items():
     torch.testing.assert_close(result[key], value, rtol=1e-4, atol=1e-5, msg=key)
-  for net in ("policy", "critic"):
-    for a, p in zip(getattr(eager, net).parameters(), getattr(compiled, net).parameters(), strict=True):
-      torch.testing.assert_close(p, a, rtol=1e-4, atol=1e-5)
+  assert_same_networks(eager, compiled, rtol=1e-4, atol=1e-5)

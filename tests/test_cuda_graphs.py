@@ -70,19 +70,6 @@ def test_graphed_env_step_matches_eager(task):
   assert graphed._step_graph is not None and eager._step_graph is None
 
 
-def _without_key_bias(name: str, param: torch.Tensor) -> torch.Tensor:
-  """`param`, less the key third of an attention map's bias (`...qkv.bias`).
-
-  The key bias adds one constant to all of a query's scores, so softmax makes its true gradient 0 and its Adam steps
-  follow the gradient's rounding noise alone. Compiled kernels round otherwise than eager ones, and those ±lr steps
-  then differ (2 of a map's 192 bias entries by 1.9e-4 after two updates, seen on an H100).
-  """
-  if not name.endswith("qkv.bias"):
-    return param
-  width = param.shape[0] // 3
-  return torch.cat([param[:width], param[2 * width :]])
-
-
 @cuda_only
 @pytest.mark.parametrize(
   ("algo", "pack_rows", "bf16", "compiled"),
@@ -94,7 +81,7 @@ def _without_key_bias(name: str, param: torch.Tensor) -> torch.Tensor:
     ("bodygen", True, False, True),
   ],
 )
-def test_graphed_update_matches_eager(learner, algo, pack_rows, bf16, compiled):
+def test_graphed_update_matches_eager(learner, assert_same_networks, algo, pack_rows, bf16, compiled):
   """Two updates with graphed minibatch steps (compiled networks in them with `compiled`) against eager ones."""
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
@@ -117,8 +104,6 @@ def test_graphed_update_matches_eager(learner, algo, pack_rows, bf16, compiled):
       results.append(ppo.update(batch))
     for key, value in results[0].items():
       torch.testing.assert_close(value, results[1][key], msg=key, **tol)
-    for net in ("policy", "critic"):
-      for (name, a), b in zip(getattr(graphed, net).named_parameters(), getattr(eager, net).parameters(), strict=True):
-        torch.testing.assert_close(_without_key_bias(name, a), _without_key_bias(name, b), msg=name, **tol)
+    assert_same_networks(eager, graphed, **tol)
   control = 2
   assert control in graphed.graphs.graphs and graphed.graphs.warmed[control] == WARMUP

@@ -2,6 +2,7 @@
 output against the root row of the full one, and a PPO update with `pack_rows` against one without."""
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from gecode_warp.policies import LimbTransformer
 from gecode_warp.policies.transformer import RowPacking
@@ -44,6 +45,38 @@ def test_packed_transformer_matches_padded_forward_and_gradients():
         torch.testing.assert_close(p, a, rtol=0, atol=1e-10)
 
 
+class _OpNames(TorchDispatchMode):
+  """Records the names of the aten operators run under it."""
+
+  def __init__(self):
+    super().__init__()
+    self.names = set()
+
+  def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+    self.names.add(func.overloadpacket.__name__)
+    return func(*args, **(kwargs or {}))
+
+
+def test_packing_passes_gradients_back_by_gathers():
+  """The packed stack's backward has no scatter-add: autograd's gradient of a gather (index_add) would pile the
+  gradients of all padded rows onto the one zero row `unpack` reads them from, atomics contended on a GPU. The input
+  rows' gradients are the padded stack's."""
+  g = torch.Generator().manual_seed(4)
+  x, index, valid = limb_batch(g)
+  torch.manual_seed(5)
+  net = LimbTransformer(11).double()
+  weights = torch.randn(*valid.shape, 64, generator=g, dtype=torch.float64)
+  grads = []
+  for capacity in (None, int(valid.sum()) + 2):
+    rows = x.clone().requires_grad_()
+    loss = (net(rows, index, valid, capacity=capacity) * weights).sum()
+    with _OpNames() as ops:
+      loss.backward()
+    grads.append(rows.grad)
+  assert "index_select" in ops.names and not ops.names & {"index_add", "index_put", "scatter_add"}, ops.names
+  torch.testing.assert_close(grads[1], grads[0], rtol=0, atol=1e-12)
+
+
 def test_root_only_output_matches_the_full_root_row():
   g = torch.Generator().manual_seed(2)
   x, index, valid = limb_batch(g)
@@ -62,16 +95,14 @@ def test_root_only_output_matches_the_full_root_row():
       torch.testing.assert_close(r, a, rtol=0, atol=1e-10)
 
 
-def test_packed_update_matches_padded(twin_learners, twin_update):
+def test_packed_update_matches_padded(twin_learners, twin_update, assert_same_networks):
   """Two updates of crawler (design and control minibatches, some mixed) with and without `pack_rows`."""
   env, padded, packed = twin_learners(pack_rows=True)
   for epoch in range(2):
     batch, expected, result = twin_update(padded, packed, seed=epoch)
     for key, value in expected.items():
       torch.testing.assert_close(result[key], value, rtol=1e-4, atol=1e-5, msg=key)
-    for net in ("policy", "critic"):
-      for a, p in zip(getattr(padded, net).parameters(), getattr(packed, net).parameters(), strict=True):
-        torch.testing.assert_close(p, a, rtol=1e-4, atol=1e-5)  # float32 sums in another order, then Adam
+    assert_same_networks(padded, packed, rtol=1e-4, atol=1e-5)  # float32 sums in another order, then Adam
   rows = batch.valid_rows.sum(1)
   assert padded._capacity is None and packed._capacity % packed.cfg.minibatch == 0
   assert (

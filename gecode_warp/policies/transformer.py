@@ -73,12 +73,34 @@ class _Block(nn.Module):
     return out[:, 0]
 
 
+class _Gather(torch.autograd.Function):
+  """Rows `x[index]` ([M, C] -> [K, C]), zeroed where `keep` [K] bool is False (None: none zeroed), whose gradient
+  gathers as well: `grad[back]` zeroed where `back_keep` is False, instead of autograd's scatter-add (atomics, and on
+  the GPU contended where many padded rows read one zero row). Exact where `index` on its kept rows and `back` on its
+  kept rows are inverse maps, and the rows of x that `back` drops get no gradient."""
+
+  @staticmethod
+  def forward(ctx, x, index, keep, back, back_keep):
+    ctx.save_for_backward(back, back_keep)
+    out = x.index_select(0, index)
+    return out if keep is None else out.masked_fill(~keep[:, None], 0)
+
+  @staticmethod
+  def backward(ctx, grad):
+    back, back_keep = ctx.saved_tensors
+    return grad.index_select(0, back).masked_fill(~back_keep[:, None], 0), None, None, None, None
+
+
 class RowPacking:
   """The valid rows of a [B, L] batch in row-major order, packed into `capacity` slots.
 
   `capacity` must be at least valid.sum() (the caller knows it without a host sync); surplus valid rows would be
   dropped. Unused slots hold a copy of row 0 (the first robot's root) and are never unpacked, so what they compute
   reaches no output and no gradient. `root` [B] int64 is the slot of each robot's row 0 (which must be valid).
+
+  `pack` and `unpack` are each other's gradient on the used slots (both gathers, no scatter-add): `pack` passes no
+  gradient from the unused slots back, which receive none where, as in `LimbTransformer`, only `unpack` and `root`
+  read the packed rows out.
 
   Args:
     valid: [B, L] bool.
@@ -89,19 +111,22 @@ class RowPacking:
     self.shape = valid.shape
     flat = valid.flatten()
     rows = torch.arange(flat.numel(), device=valid.device)
-    # [B * L] slot of each row; padded (and surplus) rows read slot `capacity`, the zero row `unpack` appends
+    # [B * L] slot of each row; padded (and surplus) rows get slot `capacity`: none
     self.slot = torch.where(flat, torch.cumsum(flat, 0) - 1, capacity).clamp_max(capacity)
     read = torch.zeros(capacity + 1, dtype=torch.int64, device=valid.device)
     self.read = read.scatter(0, self.slot, rows)[:capacity]  # [capacity] source row of each slot (unused: row 0)
     self.root = self.slot.view(valid.shape)[:, 0]
+    self._packed_row = self.slot < capacity  # [B * L]
+    self._row_slot = self.slot.clamp_max(capacity - 1)  # [B * L], read where `_packed_row`
+    self._used = torch.arange(capacity, device=valid.device) < flat.sum()  # [capacity]
 
   def pack(self, x: torch.Tensor) -> torch.Tensor:
     """[B, L, C] -> [capacity, C]."""
-    return x.reshape(-1, x.shape[-1]).index_select(0, self.read)
+    return _Gather.apply(x.reshape(-1, x.shape[-1]), self.read, None, self._row_slot, self._packed_row)
 
   def unpack(self, packed: torch.Tensor) -> torch.Tensor:
     """[capacity, C] -> [B, L, C], zeros on the rows not packed."""
-    rows = torch.cat([packed, packed.new_zeros(1, packed.shape[-1])]).index_select(0, self.slot)
+    rows = _Gather.apply(packed, self._row_slot, self._packed_row, self.read, self._used)
     return rows.view(*self.shape, packed.shape[-1])
 
 
