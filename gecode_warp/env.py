@@ -13,10 +13,10 @@ commits are masked fixed-size launches (`DesignConstants`). On CUDA the physics 
 from a CUDA graph. With `step_graph=True` the whole step (physics substeps, our kernels, the
 design commit, resets) is one CUDA graph instead, captured at the third step after two eager
 warm-up steps and replayed on static action buffers. It matches the eager step on an H100
-(`tests/test_cuda_graphs.py`); the trainer turns it on with CUDA, the env only when asked. TerrainCrosser's raise-until-clear lift is
-a device loop whose condition is read on the host after each iteration (`graphs.DeviceLoop`, one
-synchronisation per iteration), because its collision body is not known to be allocation-free; its step always
-runs eagerly around the physics graph.
+(`tests/test_cuda_graphs.py`); the trainer turns it on with CUDA, the env only when asked.
+TerrainCrosser's raise-until-clear lift is a device loop whose condition is read on the host after each
+iteration (`graphs.DeviceLoop`, one synchronisation per iteration), because its collision body is not known to be
+allocation-free; its step always runs eagerly around the physics graph.
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")
     obs = env.reset()

@@ -440,14 +440,14 @@ def _gecode_flags(given: set[str]) -> set[str]:
 
 def _check_flags(values: dict, given: set[str]) -> None:
   """Reject flags the command does not take, before the config is built from the others' defaults: with --resume or
-  --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, `MACHINE_FLAGS`), with --algo bodygen the --gecode.* flags (a
-  resumed or evaluated run's algorithm is its checkpoint's: `_finish` checks those)."""
+  --eval any flag but theirs (`RESUME_FLAGS`, `EVAL_FLAGS`, `MACHINE_FLAGS`), with --algo bodygen the --gecode.* flags
+  (a resumed or evaluated run's algorithm is its checkpoint's: `_finish` checks those)."""
   for mode, free in (("resume", RESUME_FLAGS), ("eval", EVAL_FLAGS)):
     fixed = given - set(free) - {"resume", "eval", *MACHINE_FLAGS}
     if values[mode] is not None and fixed:
+      allowed = _flags({*free, *MACHINE_FLAGS})
       raise ValueError(
-        f"--{mode} runs the checkpoint's saved config: with it only {_flags({*free, *MACHINE_FLAGS})} may be given, not "
-        f"{_flags(fixed)}"
+        f"--{mode} runs the checkpoint's saved config: with it only {allowed} may be given, not {_flags(fixed)}"
       )
   ignored = _gecode_flags(given)
   if values["algo"] == "bodygen" and ignored and values["resume"] is None and values["eval"] is None:
