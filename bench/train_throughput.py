@@ -97,7 +97,12 @@ def main() -> None:
   parser.add_argument("--minibatch", type=int, default=2048)
   parser.add_argument("--passes", type=int, default=10)
   parser.add_argument("--interactions", type=int, default=50_000_000, help="run length to extrapolate to")
-  parser.add_argument("--step-graph", action="store_true", help="replay the whole env step from one CUDA graph")
+  parser.add_argument(
+    "--step-graph",
+    action=argparse.BooleanOptionalAction,
+    default=None,
+    help="replay the whole env step from one CUDA graph (default: as the trainer, on with CUDA where the task allows)",
+  )
   parser.add_argument(
     "--update-modes", nargs="+", choices=["graphs", "eager"], default=None, help="default: both on CUDA, eager on CPU"
   )
@@ -108,7 +113,9 @@ def main() -> None:
     default=["highest"],
     help="float32 matmul precision, or bf16: TF32 matmuls and the networks under bfloat16 autocast (--ppo.bf16-autocast)",
   )
-  parser.add_argument("--rows", nargs="+", choices=["padded", "packed"], default=["padded"])
+  parser.add_argument(
+    "--rows", nargs="+", choices=["padded", "packed"], default=["packed"], help="default: packed, as the trainer"
+  )
   parser.add_argument(
     "--compile", nargs="+", choices=["eager", "compiled"], default=["eager"], help="the update's network evaluations"
   )
@@ -125,7 +132,7 @@ def main() -> None:
       device=args.device,
       step_graph=args.step_graph,
       seed=args.seed,
-      ppo=PPOConfig(**ppo_args, cuda_graphs=False),
+      ppo=PPOConfig(**ppo_args, cuda_graphs=False, pack_rows=False),
     )
   )
   env = trainer.env

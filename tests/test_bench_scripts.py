@@ -589,7 +589,7 @@ def test_log_transfer():
 @pytest.mark.parametrize(
   ("argv", "settle", "variants"),
   [
-    ([], 2, [("eager", "highest", "padded", "eager")]),
+    ([], 2, [("eager", "highest", "packed", "eager")]),
     (
       ["--settle", 1, "--update-modes", "graphs", "eager", "--matmul", "high", "bf16", "--rows", "packed"]
       + ["--compile", "eager", "compiled"],
@@ -600,7 +600,7 @@ def test_log_transfer():
 )
 def test_train_throughput_variants(monkeypatch, capsys, argv, settle, variants):
   """`--settle` training epochs (faked: an Adam step of the policy) make the snapshot; then one learner per update mode
-  x matmul x rows x networks (CPU default: eager, fp32 "highest", padded, eager), in that order, each built with its
+  x matmul x rows x networks (CPU default: eager, fp32 "highest", packed, eager), in that order, each built with its
   PPOConfig flags (batch 160, minibatch 32, 2 passes), under its float32 matmul precision (bf16: "high"), started from
   a fresh copy of the snapshot: its policy and Adam state are the settled ones even after an earlier variant stepped
   its own Adam state in place. Its row starts with task, worlds, device, env graph and the variant; the header has
