@@ -5,7 +5,8 @@ return of the episodes that ended in a logged epoch, proximity bonus excluded; `
 `eval/return` when deterministic evaluation ran) and, for GeCode, `genes.jsonl` (live anchors). Wall s runs from the
 event file's creation (the start of training, after the env and networks are built) to the last logged epoch; train
 steps/s is the env steps over the wall time between the first logged epoch (which loads kernels and captures graphs)
-and the last. A run with no logged epoch gets a row of dashes. Returns (nan where no episode had
+and the last. Both read the events' wall clock, so a resumed run's also count the time between its stop and its
+resume. A run with no logged epoch gets a row of dashes. Returns (nan where no episode had
 ended) are read at the first logged epoch at or after each fraction of the run in `--at`, and averaged over the last
 `--last` logged epochs that had any. The device column is what config.json names (`cuda:0`); name the card next to
 any figure you report.
