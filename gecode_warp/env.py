@@ -502,19 +502,35 @@ class CoDesignEnv:
       self._observe()
 
   def _check_state_values(self, state: dict[str, torch.Tensor | str]) -> None:
-    """ValueError naming the first counter out of its range, or an invalid design (host sync: loading only)."""
-    spec = self.spec
+    """ValueError naming the first counter out of its range, the first world whose counters no episode reaches
+    together, or an invalid design (host sync: loading only). Between steps a world is in stage 0 after fewer than T
+    topology steps, in stages 1 and 2 after T; it counts control steps (fewer than the limit: the last one resets it)
+    only in stage 2; its episode length is its topology steps, plus its attribute step and control steps in stage 2."""
+    spec, top = self.spec, self.spec.num_topology_steps
     ranges = {
       "stage": (STAGE_TOPOLOGY, STAGE_CONTROL),
-      "topology_steps": (0, spec.num_topology_steps),
-      "control_steps": (0, spec.max_control_steps),
-      "episode_length": (0, spec.num_topology_steps + 1 + spec.max_control_steps),
+      "topology_steps": (0, top),
+      "control_steps": (0, spec.max_control_steps - 1),
+      "episode_length": (0, top + spec.max_control_steps),
     }
     for k, (lo, hi) in ranges.items():
       bad = (state[k] < lo) | (state[k] > hi)
       if bad.any():
         w = int(torch.nonzero(bad)[0])
         raise ValueError(f"env state {k!r} of world {w} is {int(state[k][w])}, outside [{lo}, {hi}]")
+    stage, topology, control = state["stage"], state["topology_steps"], state["control_steps"]
+    in_control = stage == STAGE_CONTROL
+    bad = (stage == STAGE_TOPOLOGY) != (topology < top)
+    bad |= ~in_control & (control != 0)
+    bad |= state["episode_length"] != topology + torch.where(in_control, 1 + control, 0)
+    if bad.any():
+      w = int(torch.nonzero(bad)[0])
+      counters = ", ".join(f"{k} {int(state[k][w])}" for k in ranges)
+      raise ValueError(
+        f"env state of world {w} has {counters}, which no episode reaches together (stage 0 after fewer than {top}"
+        f" topology steps, stages 1 and 2 after {top}; control steps only in stage 2; episode_length = topology_steps"
+        " + 1 + control_steps in stage 2, topology_steps before)"
+      )
     self.space.check_valid(DesignState(state["slot_active"], state["latent"], state["birth"], state["next_birth"]))
 
   # -------------------------------------------------------------------------------- internals

@@ -475,8 +475,30 @@ def test_load_state_dict_checks_before_it_copies():
     env.load_state_dict({**fresh, "generator": torch.zeros(3, dtype=torch.uint8)})
   with pytest.raises(ValueError, match="env state 'stage' of world 1 is 3, outside \\[0, 2\\]"):
     env.load_state_dict({**fresh, "stage": torch.tensor([0, 3])})
-  with pytest.raises(ValueError, match="env state 'control_steps' of world 0 is 1001, outside \\[0, 1000\\]"):
-    env.load_state_dict({**fresh, "control_steps": torch.tensor([1001, 0])})
+  with pytest.raises(ValueError, match="env state 'control_steps' of world 0 is 1000, outside \\[0, 999\\]"):
+    env.load_state_dict({**fresh, "control_steps": torch.tensor([1000, 0])})  # the 1000th control step resets
+  inconsistent = [  # counters in range that no episode reaches together (the fresh state: stage 0, all counters 0)
+    ({"stage": torch.tensor([0, 1])}, "world 1 has stage 1, topology_steps 0, control_steps 0, episode_length 0"),
+    (
+      {"control_steps": torch.tensor([3, 0])},
+      "world 0 has stage 0, topology_steps 0, control_steps 3, episode_length 0",
+    ),
+    (
+      {"episode_length": torch.tensor([0, 2])},
+      "world 1 has stage 0, topology_steps 0, control_steps 0, episode_length 2",
+    ),
+    (
+      {"stage": torch.tensor([2, 0]), "topology_steps": torch.tensor([5, 0]), "episode_length": torch.tensor([5, 0])},
+      "world 0 has stage 2, topology_steps 5, control_steps 0, episode_length 5",  # stage 2 counts its attribute step
+    ),
+  ]
+  for changes, message in inconsistent:
+    with pytest.raises(ValueError, match=f"{message}, which no episode reaches together"):
+      env.load_state_dict({**fresh, **changes})
+  consistent = {"stage": torch.tensor([2, 1]), "topology_steps": torch.tensor([5, 5])}
+  consistent |= {"control_steps": torch.tensor([4, 0]), "episode_length": torch.tensor([10, 5])}
+  env.load_state_dict({**fresh, **consistent})  # stage 2 after 4 control steps, stage 1 before its attribute step
+  env.load_state_dict(before)
   orphan = fresh["slot_active"].clone()
   orphan[0, 0] = False
   with pytest.raises(ValueError, match="invalid design in worlds \\[0\\]: root inactive"):
