@@ -78,6 +78,8 @@ def test_dataset_classes_codes_and_distances():
   assert len(set(data.class_codes)) == data.num_classes
   ids = torch.arange(data.num_classes)
   full = pairwise_tree_edit_distance(data.class_codes)
+  table = data.distances.table  # computed once, kept where the classes are: lookups are device gathers
+  assert table.shape == (data.num_classes,) * 2 and table.dtype == torch.float32 and table.device == data.classes.device
   np.testing.assert_array_equal(data.distances.lookup(ids, ids).numpy(), full)
   table = TreeDistanceTable(data.class_codes)
   np.testing.assert_array_equal(table.lookup(ids[:3], ids[1:]).numpy(), full[:3, 1:])
@@ -172,15 +174,16 @@ def test_spearman_latent_ted_ranks_cosine_distance_against_tree_edit_distance():
   latent and 1 edit apart, the pair (0, 2) 1 - cos(1) = 0.460 and 2 edits: distance ranks agree, rho = 1."""
   th = torch.tensor([-0.5, 0.0, 0.5])
   z = torch.stack([th.cos(), th.sin()], 1)
-  codes = ["()", "(())", "((()))"]
-  assert spearman_latent_ted(z, codes, 200, torch.Generator().manual_seed(0)) == pytest.approx(1.0)
+  table = TreeDistanceTable(["()", "(())", "((()))"])
+  assert spearman_latent_ted(z, torch.arange(3), table, 200, torch.Generator().manual_seed(0)) == pytest.approx(1.0)
 
 
 def test_spearman_latent_ted_draws_distinct_pairs_only():
   """Two designs: every pair i != j is the same pair (latent distance 1, tree-edit distance 2), so both samples are
   constant and the correlation is nan (a self pair would add distance 0 to both)."""
   z = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
-  assert math.isnan(spearman_latent_ted(z, ["()", "((()))"], 100, torch.Generator().manual_seed(0)))
+  table = TreeDistanceTable(["()", "((()))"])
+  assert math.isnan(spearman_latent_ted(z, torch.arange(2), table, 100, torch.Generator().manual_seed(0)))
 
 
 # -------------------------------------------------------------------------------------- training

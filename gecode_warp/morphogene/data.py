@@ -11,12 +11,11 @@ marked by the presence mask chi. Slots keep the slot-tree order (breadth-first b
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from ..design import DesignSpace, DesignState
 from ..geometry import body_geometry
-from .trees import topology_classes, topology_codes, tree_edit_distance
+from .trees import pairwise_tree_edit_distance, topology_classes, topology_codes
 
 MORPH_DIM = 12
 """D_M: numbers per slot of the morphology vector."""
@@ -39,33 +38,23 @@ def morphology_vectors(space: DesignSpace, state: DesignState) -> tuple[torch.Te
 
 
 class TreeDistanceTable:
-  """Tree-edit distances between topology classes, computed on first use and kept (host, int64).
+  """Tree-edit distances between all pairs of topology classes, computed once on the host and kept on the device.
 
   Args:
     class_codes: K canonical codes, one per class id 0..K-1.
+    device: where the table is kept.
+
+  Attributes:
+    table: [K, K] float32 distances on `device`.
   """
 
-  def __init__(self, class_codes: list[str]):
+  def __init__(self, class_codes: list[str], device: torch.device | str = "cpu"):
     self.class_codes = class_codes
-    num = len(class_codes)
-    self.table = np.full((num, num), -1, dtype=np.int64)
-    np.fill_diagonal(self.table, 0)
+    self.table = torch.as_tensor(pairwise_tree_edit_distance(class_codes), dtype=torch.float32, device=device)
 
   def lookup(self, class_a: torch.Tensor, class_b: torch.Tensor) -> torch.Tensor:
-    """[A, C] float32 distances between classes `class_a` [A] and `class_b` [C] (int64), on their device.
-
-    One host round-trip; missing entries are filled with `trees.tree_edit_distance`.
-    """
-    a = class_a.cpu().numpy()
-    b = class_b.cpu().numpy()
-    block = self.table[np.ix_(a, b)]
-    rows, cols = np.nonzero(block < 0)
-    missing = np.unique(np.sort(np.stack([a[rows], b[cols]], 1), axis=1), axis=0)
-    for i, j in missing:
-      self.table[i, j] = self.table[j, i] = tree_edit_distance(self.class_codes[i], self.class_codes[j])
-    if len(missing):
-      block = self.table[np.ix_(a, b)]
-    return torch.as_tensor(block, dtype=torch.float32, device=class_a.device)
+    """[A, C] float32 distances between classes `class_a` [A] and `class_b` [C] (int64, on the table's device)."""
+    return self.table[class_a[:, None], class_b[None, :]]
 
 
 class MorphologyDataset:
@@ -80,7 +69,8 @@ class MorphologyDataset:
     classes: [N] int64 topology class ids 0..K-1 on the device (equal iff the trees are isomorphic).
     codes: N canonical tree codes (host list of str), codes[i] names classes[i].
     class_codes: K canonical codes, one per class id.
-    distances: the class-level tree-edit distance table used by the tree metric loss.
+    distances: the class-level tree-edit distance table (on the device) used by the tree metric loss and the
+      Spearman metric.
   """
 
   def __init__(self, space: DesignSpace, size: int, generator: torch.Generator | None = None, chunk: int = 16384):
@@ -102,7 +92,7 @@ class MorphologyDataset:
     first = torch.full((num_classes,), size, dtype=torch.int64, device=self.classes.device)
     first = first.scatter_reduce(0, self.classes, order, reduce="amin").tolist()
     self.class_codes = [self.codes[i] for i in first]
-    self.distances = TreeDistanceTable(self.class_codes)
+    self.distances = TreeDistanceTable(self.class_codes, self.classes.device)
 
   def __len__(self) -> int:
     return self.vec.shape[0]

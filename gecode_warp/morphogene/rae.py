@@ -32,7 +32,6 @@ from ..config import _COUNT, _NON_NEGATIVE, _POSITIVE, _check, _help
 from ..design import DesignSpace
 from ..torch_io import load_saved, save_atomic
 from .data import MORPH_DIM, MorphologyDataset, TreeDistanceTable
-from .trees import tree_edit_distance
 
 LOSS_KEYS = ("total", "attr", "mask", "reg", "topo", "tree")
 """Names of `rae_losses`' entries, in the order of the paper's table (§14.5)."""
@@ -287,22 +286,28 @@ def spearman_correlation(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def spearman_latent_ted(
-  z: torch.Tensor, codes: list[str], pairs: int = 10_000, generator: torch.Generator | None = None
+  z: torch.Tensor,
+  classes: torch.Tensor,
+  distances: TreeDistanceTable,
+  pairs: int = 10_000,
+  generator: torch.Generator | None = None,
 ) -> float:
   """Spearman correlation between cosine latent distance and tree-edit distance over random pairs.
 
   Args:
     z: [N, D] codes (N >= 2).
-    codes: N canonical tree codes of the samples.
+    classes: [N] int64 topology class ids of the samples, on z's device.
+    distances: tree-edit distances between the class ids (on z's device).
     pairs: number of random pairs (i, j), i != j, drawn with `generator` (on z's device).
   """
   n = z.shape[0]
   i = torch.randint(0, n, (pairs,), generator=generator, device=z.device)
   j = (i + torch.randint(1, n, (pairs,), generator=generator, device=z.device)) % n
   unit = F.normalize(z, dim=-1)
-  latent = (1.0 - (unit[i] * unit[j]).sum(-1)).cpu().numpy()
-  ted = np.array([tree_edit_distance(codes[a], codes[b]) for a, b in zip(i.tolist(), j.tolist(), strict=True)])
-  return spearman_correlation(latent, ted)
+  latent = 1.0 - (unit[i] * unit[j]).sum(-1)
+  ted = distances.table[classes[i], classes[j]]
+  both = torch.stack([latent, ted]).cpu().numpy()  # one host transfer
+  return spearman_correlation(both[0], both[1])
 
 
 # --------------------------------------------------------------------------------------- training
@@ -408,7 +413,7 @@ def evaluate_rae(
   return {
     "losses": losses,
     "topology_1nn": topology_1nn(z, data.classes),
-    "spearman": spearman_latent_ted(z, data.codes, pairs, generator),
+    "spearman": spearman_latent_ted(z, data.classes, data.distances, pairs, generator),
     "classes": data.num_classes,
   }
 
