@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The GPU runs behind BENCHMARKS.md, each under its own time limit, logs under $OUT/logs (`tests`, `min`: one 10-min call).
+# The GPU runs behind BENCHMARKS.md, each under its own time limit, logs under $OUT/logs.
 #   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
-#   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (limits: 580 s)
+#   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (limits: 670 s)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
 #   bash bench/gpu_evidence.sh update    train throughput with each matmul precision (and bf16 autocast) and row
 #                                        layout, the env step's device time by kernel against the raw physics, then
@@ -10,8 +10,8 @@
 #                                        is the profiles)
 #   bash bench/gpu_evidence.sh compile   train throughput with the update's networks compiled (--ppo.compile) and
 #                                        eager, rows packed, TF32 and bf16
-#   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (<10 min)
-# codesign reads I= (interactions per run, 3e6), T= (seconds per run, 200), R= (RAE seconds, 130; 0 skips it),
+#   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (10 min)
+# codesign reads I= (interactions per run, 3e6), T= (seconds per run, 170), R= (RAE seconds, 200; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off), G= (extra train flags, e.g. "--step-graph") and RT= (tasks
 # whose RAE is trained after the runs, e.g. "walker-hard").
 set -u
@@ -27,7 +27,7 @@ run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a fai
   timeout "$limit" "$@" > "$OUT/logs/$name.log" 2>&1
   echo "$name rc=$? $((SECONDS - start))s" | tee -a "$OUT/logs/summary.txt"
 }
-tests() { run tests 240 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
+tests() { run tests 330 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
 env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
   run "$1" "$2" python3 bench/env_throughput.py --tasks $3 --num-worlds $4 --steps 100 --warmup 60 --cpu-seconds 2 \
     --out "$OUT/$1" ${5:-}
@@ -53,7 +53,7 @@ case $mode in
     train ;;
   full)
     tests
-    run sync_graph 120 python3 bench/sync_check.py --tasks crawler walker-hard stepper --num-worlds 4096 --warmup 20 --steps 200 --step-graph
+    run sync_graph 300 python3 bench/sync_check.py --tasks crawler walker-hard stepper --num-worlds 4096 --warmup 20 --steps 200 --step-graph
     run sync_terrain 90 python3 bench/sync_check.py --tasks terraincrosser --num-worlds 4096 --warmup 20 --steps 200
     run commit 90 python3 bench/design_commit.py --tasks crawler --num-worlds 4096 --repeats 50 --commit-repeats 10 --out "$OUT/commit"
     env_sweep env 200 "crawler walker-hard" "1024 4096 8192"
@@ -70,7 +70,7 @@ case $mode in
     run train_compile 300 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 2 --epochs 2 \
       --step-graph --update-modes graphs --matmul high bf16 --rows packed --compile eager compiled ;;
   codesign)
-    I=${I:-3000000} T=${T:-200} R=${R:-130} G=${G:-} RT=${RT:-}
+    I=${I:-3000000} T=${T:-170} R=${R:-200} G=${G:-} RT=${RT:-}
     rm -rf "$OUT/runs"  # a rerun into the same OUT replaces its runs (a new run refuses a run directory in use)
     enc=${ENC:-}
     rae() { run "rae_$1" "$R" python3 -m gecode_warp.rae --task "$1" --out "$OUT/rae/$1" --device cuda; }
