@@ -48,6 +48,15 @@ def kinds(batch):
   return control, batch.valid & (batch.stage != STAGE_CONTROL)
 
 
+def test_the_state_after_an_episode_end_is_a_design_state(rollout):
+  """`build_batch` values a finished episode's last state in place of its successor, which must be the next
+  episode's first state, a design state, whose control value GAE does not read."""
+  s = rollout.store
+  H = rollout.horizon
+  assert s["done"].any()
+  assert (s["stage"][1 : H + 1][s["done"]] != STAGE_CONTROL).all()
+
+
 def test_truncated_rows_bootstrap_on_their_final_observation(rollout, built):
   """A row that ends its episode by truncation has the value target r + gamma V(final observation) (GAE's delta,
   the recursion cut there): V from the control critic on the rows as the updated normaliser reads them, in return

@@ -40,6 +40,18 @@ def test_a_truncated_row_cuts_the_recursion_it_bootstraps():
   torch.testing.assert_close(target, torch.tensor([[5.5], [1.0]]))  # V + A with V = 0
 
 
+def test_a_done_row_cuts_even_a_non_finite_next_advantage():
+  """The row after a done one may be valued as the finished episode's last state (`build_batch` does so for the
+  design row that follows), NaN after a non-finite state: that row's advantage is NaN, and the done row's stays
+  its own delta (a product with not_done would give 0 * NaN = NaN)."""
+  reward = torch.ones(2, 1)
+  value = torch.tensor([[0.0], [float("nan")]])
+  next_value = torch.tensor([[float("nan")], [0.0]])
+  terminated = torch.tensor([[True], [False]])
+  adv, _ = control_gae(reward, value, next_value, terminated, terminated, 0.9, 0.5)
+  assert adv[0, 0].item() == 1.0 and adv[1, 0].isnan()
+
+
 def test_gae_crosses_the_rollout_boundary_with_the_next_value():
   reward = torch.ones(2, 1)
   value = torch.zeros(2, 1)
@@ -84,25 +96,31 @@ def test_two_short_episodes_of_one_world_in_one_rollout_are_both_kept():
   ]
 
 
-def test_single_stage_values_match_the_per_state_critic():
-  """`_values` with one stage for all states (only its network runs) equals the all-stage path with that stage."""
+def test_design_values_run_each_stage_network_on_its_own_slots():
+  """`build_batch` values the design buffer by fixed slices (each episode slot's topology steps, then its attribute
+  step): the stages recorded there are those of the slices, and the values equal the per-state critic (every stage
+  network on every state, each taking its own stage's) in the design tracker's units."""
   from gecode_warp.config import PPOConfig
-  from gecode_warp.env import STAGE_TOPOLOGY
+  from gecode_warp.env import STAGE_ATTRIBUTE, STAGE_TOPOLOGY
   from gecode_warp.ppo.bodygen import BodyGenPPO
 
   env = CoDesignEnv("cheetah", 6)
   ppo = BodyGenPPO(env, PPOConfig(batch=60, minibatch=32, passes=1))
   env.reset()
   ppo.collect()
-  ppo.control_scale.var.fill_(4.0)  # std 2
   ppo.design_scale.var.fill_(9.0)  # std 3
-  s = ppo.store
-  rows, index, valid, gene = (s[k].flatten(0, 1) for k in ("rows", "index", "valid_rows", "gene"))
-  for stage in (STAGE_TOPOLOGY, STAGE_CONTROL):
-    per_state = torch.full(rows.shape[:1], stage, dtype=torch.int64)
-    one = ppo._values(rows, index, valid, stage, gene)
-    torch.testing.assert_close(one, ppo._values(rows, index, valid, per_state, gene), rtol=1e-6, atol=1e-6)
-    assert one.shape == (rows.shape[0],) and one.abs().sum() > 0
+  recorded = ppo.design.filled | ppo.design.ready  # [N, E, S]
+  assert recorded.any()
+  slices = torch.tensor([STAGE_TOPOLOGY] * env.spec.num_topology_steps + [STAGE_ATTRIBUTE]).expand_as(recorded)
+  assert torch.equal(ppo.design.data["stage"][recorded], slices[recorded])
+  ready = {k: v.flatten(0, 2) for k, v in ppo.design.data.items()}
+  keys = ("rows", "index", "valid_rows", "gene")
+  got = ppo._per_design_stage(lambda st, x: ppo._values(*(x[k] for k in keys[:3]), st, x["gene"]), ready, keys)
+  with torch.no_grad():
+    rows = ppo.obs_norm(ready["rows"])
+    per_state = ppo.critic(rows, ready["index"], ready["valid_rows"], slices.flatten(), ppo._g(ready["gene"]))
+  torch.testing.assert_close(got, ppo.design_scale.unscale(per_state), rtol=1e-6, atol=1e-6)
+  assert got.shape == (recorded.numel(),) and got.abs().sum() > 0
 
 
 def test_control_gae_never_reads_design_state_values():

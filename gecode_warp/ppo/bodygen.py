@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -225,17 +226,24 @@ class BodyGenPPO:
     return stats
 
   # ------------------------------------------------------------------------------------ update
-  def _values(self, rows, index, valid, stage: torch.Tensor | int, gene) -> torch.Tensor:
-    """Critic values in return units ([M]), each state scaled by its stage's tracker. `stage` is [M] int64 (every
-    stage network runs on every state, no host sync) or one stage for all M states (only its network runs)."""
+  def _values(self, rows, index, valid, stage: int, gene) -> torch.Tensor:
+    """Critic values in return units ([M]) of `stage`'s network, scaled by that stage's tracker."""
     with torch.no_grad(), self.autocast():
-      rows, gene = self.obs_norm(rows), self._g(gene)
-      if isinstance(stage, int):
-        scale = self.control_scale if stage == STAGE_CONTROL else self.design_scale
-        return scale.unscale(self.critic.stage_value(stage, rows, index, valid, gene))
-      v = self.critic(rows, index, valid, stage, gene)
-    sigma = torch.where(stage == STAGE_CONTROL, self.control_scale.std, self.design_scale.std).float()
-    return v * (sigma + 1e-8)
+      scale = self.control_scale if stage == STAGE_CONTROL else self.design_scale
+      return scale.unscale(self.critic.stage_value(stage, self.obs_norm(rows), index, valid, self._g(gene)))
+
+  def _per_design_stage(
+    self, fn: Callable[[int, dict[str, torch.Tensor]], torch.Tensor], ready: dict[str, torch.Tensor], keys: tuple
+  ) -> torch.Tensor:
+    """[M_d] `fn(stage, states)` over the design buffer's states (`take_ready`'s [N * E * S] layout), each stage's
+    network on its own steps only: an episode's S slots hold its topology steps, then its attribute step, so each
+    stage is a fixed slice (no host sync). `states` holds the `keys` of `ready`."""
+    S, T = self.design.num_steps, self.env.spec.num_topology_steps
+    out = []
+    for stage, a, b in ((STAGE_TOPOLOGY, 0, T), (STAGE_ATTRIBUTE, T, S)):
+      states = {k: ready[k].unflatten(0, (-1, S))[:, a:b].flatten(0, 1) for k in keys}
+      out.append(fn(stage, states).view(-1, b - a))
+    return torch.cat(out, 1).flatten()
 
   def build_batch(self) -> Batch:
     """The epoch's control states (GAE) and ready design states (Monte-Carlo), flattened."""
@@ -251,17 +259,29 @@ class BodyGenPPO:
     self.obs_norm.update(rows_all.flatten(0, 1), row_keep.flatten())
     flat = lambda k: s[k].flatten(0, 1)  # noqa: E731  (the H + 1 states of rows, index, valid_rows, stage, gene)
     now = lambda k: s[k][:H].flatten(0, 1)  # noqa: E731
-    # GAE reads V(s_t) of control states and V(s_t+1) of their successors unless the episode ended at t, and such a
-    # successor is a control state too: the control critic alone values the rollout (design states' entries go unread)
-    values = self._values(flat("rows"), flat("index"), flat("valid_rows"), STAGE_CONTROL, flat("gene")).view(H + 1, n)
-    value, after = values[:H], values[1:]
-    at_final = self._values(  # a finished episode's last state, under that episode's gene
-      flat("final_rows"), flat("final_index"), flat("final_valid"), STAGE_CONTROL, now("gene")
-    ).view(H, n)
-    next_value = torch.where(s["done"], at_final, after)
-    adv, target = control_gae(s["reward"], value, next_value, s["terminated"], s["done"], cfg.gamma, cfg.gae_lambda)
+    # GAE reads V(s_t) of control states and V' of their successors: V(s_t+1), a control state too, or where the
+    # episode ended at t, V of its last state under its gene. s_t+1 is then the next episode's first state, a design
+    # state whose entry goes unread, so the last state takes its place and one control-critic pass values all
+    done = s["done"]
+
+    def ended(key: str, final: torch.Tensor) -> torch.Tensor:  # [H + 1, n, ...]: s_t+1 replaced where done[t]
+      after = s[key][1:]
+      return torch.cat([s[key][:1], torch.where(done.view(H, n, *[1] * (after.dim() - 2)), final, after)])
+
+    values = self._values(
+      ended("rows", s["final_rows"]).flatten(0, 1),
+      ended("index", s["final_index"]).flatten(0, 1),
+      ended("valid_rows", s["final_valid"]).flatten(0, 1),
+      STAGE_CONTROL,
+      ended("gene", s["gene"][:H]).flatten(0, 1),
+    ).view(H + 1, n)
+    adv, target = control_gae(s["reward"], values[:H], values[1:], s["terminated"], done, cfg.gamma, cfg.gae_lambda)
     adv, target = adv.flatten(), target.flatten()
-    design_value = self._values(ready["rows"], ready["index"], ready["valid_rows"], ready["stage"], ready["gene"])
+    design_value = self._per_design_stage(
+      lambda st, x: self._values(x["rows"], x["index"], x["valid_rows"], st, x["gene"]),
+      ready,
+      ("rows", "index", "valid_rows", "gene"),
+    )
     design_adv = design_target - design_value
     # return trackers, then targets in units of the updated std; advantages standardised per kind
     self.control_scale.update(target, control_valid)
@@ -291,7 +311,7 @@ class BodyGenPPO:
     """[M] PPO's old log-probabilities of the batch's actions: under the policy as the update starts, on the rows as
     the updated normaliser reads them (as BodyGen recomputes them there), so every ratio starts at 1, that of a
     design state whose episode ran on for epochs included. The control stack runs on the rollout's states (only its
-    control states train), both design stacks on the ready design states, each taking its own stage's."""
+    control states train), each design stack on its own stage's slots of the design buffer."""
 
     def stage_log_prob(stage: int, states: dict[str, torch.Tensor], action: str) -> torch.Tensor:
       rows = self.obs_norm(states["rows"])
@@ -300,9 +320,12 @@ class BodyGenPPO:
 
     with torch.no_grad(), self.autocast():
       control = stage_log_prob(STAGE_CONTROL, rollout, "control")
-      topology = stage_log_prob(STAGE_TOPOLOGY, ready, "topology")
-      attribute = stage_log_prob(STAGE_ATTRIBUTE, ready, "attributes")
-    return torch.cat([control, torch.where(ready["stage"] == STAGE_TOPOLOGY, topology, attribute)]).float()
+      design = self._per_design_stage(
+        lambda st, x: stage_log_prob(st, x, "topology" if st == STAGE_TOPOLOGY else "attributes"),
+        ready,
+        ("rows", "index", "valid_rows", "gene", "topology", "attributes"),
+      )
+    return torch.cat([control, design]).float()
 
   def update(self, batch: Batch) -> dict[str, torch.Tensor]:
     """`passes` passes of stage-ordered minibatches; returns device scalars (mean losses; NaN when the batch holds

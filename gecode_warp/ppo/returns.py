@@ -38,13 +38,13 @@ def control_gae(
     (advantage [T, N], target [T, N]). Rows of design states carry values too; callers use the
     control rows only (a done row cuts the recursion, so design rows never leak into them).
   """
-  not_done = (~done).to(value.dtype)
-  # where, not a product: a terminated row's V' is the value of its final observation, NaN after a non-finite state
+  # where, not a product: a terminated row's V' is the value of its final observation, NaN after a non-finite state,
+  # and the caller may value the row after a done one (a design row) as that final observation
   delta = reward + gamma * torch.where(terminated, 0.0, next_value) - value
   advantage = torch.zeros_like(value)
   running = torch.zeros_like(value[0])
   for t in range(reward.shape[0] - 1, -1, -1):
-    running = delta[t] + gamma * lam * not_done[t] * running
+    running = delta[t] + torch.where(done[t], 0.0, gamma * lam * running)
     advantage[t] = running
   return advantage, value + advantage
 
