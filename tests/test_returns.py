@@ -3,7 +3,7 @@
 import torch
 
 from gecode_warp.config import PPOConfig
-from gecode_warp.env import STAGE_CONTROL, CoDesignEnv
+from gecode_warp.env import STAGE_ATTRIBUTE, STAGE_CONTROL, STAGE_TOPOLOGY, CoDesignEnv, EnvActions
 from gecode_warp.ppo.bodygen import BodyGenPPO
 from gecode_warp.ppo.returns import DesignReturns, control_gae
 
@@ -100,10 +100,6 @@ def test_design_values_run_each_stage_network_on_its_own_slots():
   """`build_batch` values the design buffer by fixed slices (each episode slot's topology steps, then its attribute
   step): the stages recorded there are those of the slices, and the values equal the per-state critic (every stage
   network on every state, each taking its own stage's) in the design tracker's units."""
-  from gecode_warp.config import PPOConfig
-  from gecode_warp.env import STAGE_ATTRIBUTE, STAGE_TOPOLOGY
-  from gecode_warp.ppo.bodygen import BodyGenPPO
-
   env = CoDesignEnv("cheetah", 6)
   ppo = BodyGenPPO(env, PPOConfig(batch=60, minibatch=32, passes=1))
   env.reset()
@@ -127,9 +123,6 @@ def test_control_gae_never_reads_design_state_values():
   """On a real rollout (episodes ending and new design episodes starting), the control rows' advantages and targets
   do not change when every design state's value is replaced by garbage: the control critic alone can value the
   rollout (`build_batch`)."""
-  from gecode_warp.config import PPOConfig
-  from gecode_warp.ppo.bodygen import BodyGenPPO
-
   env = CoDesignEnv("cheetah", 6, seed=0)
   ppo = BodyGenPPO(env, PPOConfig(batch=6 * 40, minibatch=32, passes=1))
   env.reset()
@@ -155,9 +148,6 @@ def test_control_gae_never_reads_design_state_values():
 def test_a_non_finite_physics_state_leaves_the_batch_finite():
   """Mid-rollout, every control world's state turns NaN: the env ends those episodes (reward 0, counted as
   non-finite), their NaN final observations are never bootstrapped, and the batch and the update stay finite."""
-  from gecode_warp.config import PPOConfig
-  from gecode_warp.ppo.bodygen import BodyGenPPO
-
   env = CoDesignEnv("cheetah", 4, seed=5)
   ppo = BodyGenPPO(env, PPOConfig(batch=40, minibatch=8, passes=1))
   env.reset()
@@ -184,10 +174,6 @@ def test_a_non_finite_physics_state_leaves_the_batch_finite():
 def test_old_log_probs_are_the_policy_as_the_update_starts():
   """Every batch's old log-probabilities are its actions' under the current policy and the just-updated normaliser
   (each PPO ratio starts at 1), also for design states sampled epochs before their episode ended."""
-  from gecode_warp.config import PPOConfig
-  from gecode_warp.env import EnvActions
-  from gecode_warp.ppo.bodygen import BodyGenPPO
-
   env = CoDesignEnv("cheetah", 4, seed=2)
   ppo = BodyGenPPO(env, PPOConfig(batch=24, minibatch=8, passes=1))
   env.reset()
