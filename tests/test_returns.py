@@ -1,9 +1,12 @@
 """Credit assignment against hand-worked sequences [12.4]."""
 
+import copy
+
 import torch
 
 from gecode_warp.config import PPOConfig
 from gecode_warp.env import STAGE_ATTRIBUTE, STAGE_CONTROL, STAGE_TOPOLOGY, CoDesignEnv, EnvActions
+from gecode_warp.ppo import bodygen
 from gecode_warp.ppo.bodygen import BodyGenPPO
 from gecode_warp.ppo.returns import DesignReturns, control_gae
 
@@ -117,6 +120,44 @@ def test_design_values_run_each_stage_network_on_its_own_slots():
     per_state = ppo.critic(rows, ready["index"], ready["valid_rows"], slices.flatten(), ppo._g(ready["gene"]))
   torch.testing.assert_close(got, ppo.design_scale.unscale(per_state), rtol=1e-6, atol=1e-6)
   assert got.shape == (recorded.numel(),) and got.abs().sum() > 0
+
+
+def test_one_control_pass_gives_gae_the_two_pass_values(cheetah_env, monkeypatch):
+  """`build_batch`'s single control-critic pass (each finished episode's last state in place of its successor) hands
+  GAE, on every control row, V(s_t) and V' = V(final observation) where the episode ended at t, else V(s_t+1). The
+  second 8-step rollout of 11-step episodes starts in control (rows 0-2), truncates at row 2, then designs."""
+  env = cheetah_env(3, control_steps=5)
+  torch.manual_seed(0)
+  ppo = BodyGenPPO(env, PPOConfig(batch=24, minibatch=8, passes=1))
+  ppo.collect()
+  ppo.build_batch()
+  ppo.collect()
+  s, H = ppo.store, ppo.horizon
+  control = s["stage"][:H] == STAGE_CONTROL
+  assert control[0].all() and s["done"][2].all() and not control[3:].any()
+  scale = copy.deepcopy(ppo.control_scale)  # build_batch values before it updates the tracker
+  seen = {}
+
+  def spy(reward, value, next_value, *args):
+    seen.update(value=value, next_value=next_value)
+    return control_gae(reward, value, next_value, *args)
+
+  monkeypatch.setattr(bodygen, "control_gae", spy)
+  ppo.build_batch()
+
+  def values(rows, index, valid):  # [H, n] control-critic values in return units, rows normalised as build_batch did
+    with torch.no_grad():
+      v = ppo.critic.stage_value(
+        STAGE_CONTROL, ppo.obs_norm(rows.flatten(0, 1)), index.flatten(0, 1), valid.flatten(0, 1)
+      )
+    return scale.unscale(v).view(H, -1)
+
+  now = values(s["rows"][:H], s["index"][:H], s["valid_rows"][:H])
+  after = values(s["rows"][1:], s["index"][1:], s["valid_rows"][1:])
+  final = values(s["final_rows"], s["final_index"], s["final_valid"])
+  torch.testing.assert_close(seen["value"][control], now[control])
+  torch.testing.assert_close(seen["next_value"][control], torch.where(s["done"], final, after)[control])
+  assert not torch.equal(final[2], after[2])  # the truncated row's V' is not its successor's
 
 
 def test_control_gae_never_reads_design_state_values():
