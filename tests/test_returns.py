@@ -2,6 +2,7 @@
 
 import copy
 
+import pytest
 import torch
 
 from gecode_warp.config import PPOConfig
@@ -122,19 +123,23 @@ def test_design_values_run_each_stage_network_on_its_own_slots():
   assert got.shape == (recorded.numel(),) and got.abs().sum() > 0
 
 
-def test_one_control_pass_gives_gae_the_two_pass_values(cheetah_env, monkeypatch):
+@pytest.mark.parametrize("algo", ["bodygen", "gecode"])
+def test_one_control_pass_gives_gae_the_two_pass_values(algo, cheetah_env, learner, monkeypatch):
   """`build_batch`'s single control-critic pass (each finished episode's last state in place of its successor) hands
-  GAE, on every control row, V(s_t) and V' = V(final observation) where the episode ended at t, else V(s_t+1). The
-  second 8-step rollout of 11-step episodes starts in control (rows 0-2), truncates at row 2, then designs."""
+  GAE, on every control row, V(s_t) and V' = V(final observation, under the finished episode's gene) where the
+  episode ended at t, else V(s_t+1). The second 8-step rollout of 11-step episodes starts in control (rows 0-2),
+  truncates at row 2, then designs; under GeCode some world's next episode draws another gene."""
   env = cheetah_env(3, control_steps=5)
   torch.manual_seed(0)
-  ppo = BodyGenPPO(env, PPOConfig(batch=24, minibatch=8, passes=1))
+  ppo = learner(algo, env, PPOConfig(batch=24, minibatch=8, passes=1))
   ppo.collect()
   ppo.build_batch()
   ppo.collect()
   s, H = ppo.store, ppo.horizon
   control = s["stage"][:H] == STAGE_CONTROL
   assert control[0].all() and s["done"][2].all() and not control[3:].any()
+  if algo == "gecode":
+    assert not torch.equal(s["gene"][2], s["gene"][3])
   scale = copy.deepcopy(ppo.control_scale)  # build_batch values before it updates the tracker
   seen = {}
 
@@ -145,16 +150,14 @@ def test_one_control_pass_gives_gae_the_two_pass_values(cheetah_env, monkeypatch
   monkeypatch.setattr(bodygen, "control_gae", spy)
   ppo.build_batch()
 
-  def values(rows, index, valid):  # [H, n] control-critic values in return units, rows normalised as build_batch did
+  def values(rows, index, valid, gene):  # [H, n] control-critic values in return units, rows as build_batch read them
+    args = (ppo.obs_norm(rows.flatten(0, 1)), index.flatten(0, 1), valid.flatten(0, 1), ppo._g(gene.flatten(0, 1)))
     with torch.no_grad():
-      v = ppo.critic.stage_value(
-        STAGE_CONTROL, ppo.obs_norm(rows.flatten(0, 1)), index.flatten(0, 1), valid.flatten(0, 1)
-      )
-    return scale.unscale(v).view(H, -1)
+      return scale.unscale(ppo.critic.stage_value(STAGE_CONTROL, *args)).view(H, -1)
 
-  now = values(s["rows"][:H], s["index"][:H], s["valid_rows"][:H])
-  after = values(s["rows"][1:], s["index"][1:], s["valid_rows"][1:])
-  final = values(s["final_rows"], s["final_index"], s["final_valid"])
+  now = values(s["rows"][:H], s["index"][:H], s["valid_rows"][:H], s["gene"][:H])
+  after = values(s["rows"][1:], s["index"][1:], s["valid_rows"][1:], s["gene"][1:])
+  final = values(s["final_rows"], s["final_index"], s["final_valid"], s["gene"][:H])
   torch.testing.assert_close(seen["value"][control], now[control])
   torch.testing.assert_close(seen["next_value"][control], torch.where(s["done"], final, after)[control])
   assert not torch.equal(final[2], after[2])  # the truncated row's V' is not its successor's
