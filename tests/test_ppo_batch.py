@@ -11,7 +11,8 @@ import torch
 from torch import nn
 
 from gecode_warp.config import PPOConfig
-from gecode_warp.env import STAGE_CONTROL
+from gecode_warp.env import STAGE_ATTRIBUTE, STAGE_CONTROL, STAGE_TOPOLOGY
+from gecode_warp.ppo import bodygen
 from gecode_warp.ppo.bodygen import BodyGenPPO, _standardise, _step
 
 WORLDS, HORIZON = 4, 10
@@ -115,6 +116,28 @@ def test_design_advantages_come_from_the_design_critics(rollout, built):
   control, design = kinds(batch)
   torch.testing.assert_close(changed.advantage[design], batch.advantage[design], rtol=1e-6, atol=1e-6)
   assert (changed.advantage[control] - batch.advantage[control]).abs().max() > 1e-2
+
+
+def test_design_advantages_are_the_return_less_their_own_stage_critics_value(rollout, monkeypatch):
+  """Before standardisation, a ready design state's advantage is its episode's return less the value of its own
+  stage's critic (the topology network on topology steps, the attribute network on the attribute step), in the
+  design tracker's units as build_batch starts."""
+  ppo = fork(rollout)
+  scale = copy.deepcopy(ppo.design_scale)
+  data = {k: v.flatten(0, 2).clone() for k, v in ppo.design.data.items()}
+  ready, target = ppo.design.ready.flatten().clone(), ppo.design.target.flatten().clone()
+  assert set(data["stage"][ready].tolist()) == {STAGE_TOPOLOGY, STAGE_ATTRIBUTE}
+  seen = []
+
+  def spy(x, valid):
+    seen.append(x)
+    return _standardise(x, valid)
+
+  monkeypatch.setattr(bodygen, "_standardise", spy)
+  ppo.build_batch()
+  with torch.no_grad():
+    value = ppo.critic(ppo.obs_norm(data["rows"]), data["index"], data["valid_rows"], data["stage"])
+  torch.testing.assert_close(seen[1][ready], (target - scale.unscale(value))[ready])
 
 
 def test_surrogate_is_the_pessimistic_clipped_term(built):

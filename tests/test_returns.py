@@ -100,6 +100,25 @@ def test_two_short_episodes_of_one_world_in_one_rollout_are_both_kept():
   ]
 
 
+def test_only_the_steps_an_episode_recorded_become_ready():
+  """An episode the buffer saw only part of (it began before the learner, say) hands out only the steps it recorded,
+  one it saw none of hands out nothing, and a slot used again forgets what its earlier episode recorded. One world,
+  2 slots of 3 steps: episode A records steps 0-2 (slot 0); B records nothing (slot 1); C only step 2 (slot 0)."""
+  buf = DesignReturns(1, 3, {"x": ((), torch.float32)}, "cpu", episodes=2)
+  one = torch.ones(1, dtype=torch.bool)
+  for step in range(3):
+    buf.record(torch.tensor([step]), one, {"x": torch.tensor([float(step)])})
+  buf.finish(one, torch.tensor([1.0]))
+  assert buf.take_ready()[2].tolist() == [True] * 3 + [False] * 3
+  buf.finish(one, torch.tensor([2.0]))  # B: no step recorded
+  assert not buf.take_ready()[2].any()
+  buf.record(torch.tensor([2]), one, {"x": torch.tensor([30.0])})
+  buf.finish(one, torch.tensor([3.0]))  # C
+  data, target, valid = buf.take_ready()
+  assert valid.tolist() == [False, False, True] + [False] * 3
+  assert data["x"][valid].tolist() == [30.0] and target[valid].tolist() == [3.0]
+
+
 def test_design_values_run_each_stage_network_on_its_own_slots():
   """`build_batch` values the design buffer by fixed slices (each episode slot's topology steps, then its attribute
   step): the stages recorded there are those of the slices, and the values equal the per-state critic (every stage
