@@ -137,6 +137,11 @@ def test_tree_triplet_loss_by_hand():
   assert tree_triplet_loss(unit, anchors[:1], candidates, ted0, 0.2).item() == pytest.approx(0.8)
   ted_self = torch.tensor([[0.0, 3.0, 1.0, 3.0]])  # i+ = 2 (d 0.4), i- = 1 (d 1.0): hinge 0
   assert tree_triplet_loss(unit, anchors[:1], candidates, ted_self, 0.2).item() == pytest.approx(0.0)
+  # candidates in another order than the batch rows: ted's columns follow the candidates, so i+ = row 1 (d 1.0) and
+  # i- = row 3 (d 0.2): 1.0 - 0.2 + 0.2 = 1.0 (reading the batch rows by column number would give i- = row 0, 1.2)
+  shuffled = torch.tensor([3, 1, 2])
+  ted_shuffled = torch.tensor([[3.0, 1.0, 2.0]])
+  assert tree_triplet_loss(unit, anchors[:1], shuffled, ted_shuffled, 0.2).item() == pytest.approx(1.0)
 
 
 def test_code_regulariser_is_the_batch_mean_of_squared_code_norms():
