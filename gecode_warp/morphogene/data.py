@@ -49,7 +49,6 @@ class TreeDistanceTable:
   """
 
   def __init__(self, class_codes: list[str], device: torch.device | str = "cpu"):
-    self.class_codes = class_codes
     self.table = torch.as_tensor(pairwise_tree_edit_distance(class_codes), dtype=torch.float32, device=device)
 
   def lookup(self, class_a: torch.Tensor, class_b: torch.Tensor) -> torch.Tensor:
