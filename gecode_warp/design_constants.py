@@ -8,7 +8,8 @@ inertia, so `update(mask)` computes them directly with a fixed number of launche
 
 1. body_subtreemass and the geom bounds from the design fields (masked Warp kernels);
 2. `mujoco_warp.kinematics`, `com_pos` and `crb` at qpos0 on a constants-only Data of N worlds;
-3. M^-1 in float64 from the CSR mass matrix (a masked Warp kernel: dense Cholesky, triangular inverse);
+3. M^-1 in float64 from the CSR mass matrix (masked Warp kernels: MuJoCo's tree-sparse L^T D L factorisation, one
+   thread per world, then one thread per column of M^-1);
 4. body_invweight0, dof_invweight0 and actuator_acc0 from M^-1 (masked Warp kernels).
 
 Every launch and tensor op has a size fixed by N, none synchronises, and only worlds where `mask`
@@ -67,7 +68,9 @@ class DesignConstants:
     ints = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=int, device=self.wp_device)  # noqa: E731
     rows = np.repeat(np.arange(mjm.nv), mjm.M_rownnz)
     self._m_rows, self._m_cols = ints(rows), ints(mjm.M_colind[: len(rows)])
-    self._work = wp.zeros((mjm.nv, mjm.nv, num_worlds), dtype=wp.float64, device=self.wp_device)
+    self._dof_parent = ints(mjm.dof_parentid)
+    self._factor = wp.zeros((mjm.nv, mjm.nv, num_worlds), dtype=wp.float64, device=self.wp_device)
+    self._column = wp.zeros((num_worlds, mjm.nv, mjm.nv), dtype=wp.float64, device=self.wp_device)
     self._minv = wp.zeros((num_worlds, mjm.nv, mjm.nv), dtype=float, device=self.wp_device)
     self._bodies, self._geoms = ints(bodies), ints(geoms)
     self._body_dofs = ints(_body_dofs(mjm, bodies))
@@ -93,7 +96,18 @@ class DesignConstants:
       mjw.kinematics(m, d)
       mjw.com_pos(m, d)
       mjw.crb(m, d)
-      wp.launch(k.mass_matrix_inverse, dim=n, inputs=[wm, self._m_rows, self._m_cols, d.M, self._work], outputs=[minv])
+      wp.launch(
+        k.mass_matrix_factor,
+        dim=n,
+        inputs=[wm, self._dof_parent, self._m_rows, self._m_cols, d.M],
+        outputs=[self._factor],
+      )
+      wp.launch(
+        k.mass_matrix_inverse,
+        dim=(n, self.nv),
+        inputs=[wm, self._dof_parent, self._factor, self._column],
+        outputs=[minv],
+      )
       wp.launch(
         k.body_invweight0,
         dim=(n, self._bodies.shape[0]),

@@ -5,7 +5,8 @@ never depend on how many designs are committed. The inertial constants read the 
 (`xipos`, `subtree_com`, `cdof`) and the inverse joint-space inertia `minv` of the world:
 
 - `subtree_mass`: body_subtreemass = sum of body_mass over the body's subtree.
-- `mass_matrix_inverse`: M^-1 of the world from the CSR lower triangle of M (dense Cholesky in float64).
+- `mass_matrix_factor`, `mass_matrix_inverse`: M^-1 of the world from the CSR lower triangle of M, by MuJoCo's
+  tree-sparse L^T D L factorisation in float64, then one thread per column.
 - `geom_bounds`: geom_rbound and the local geom_aabb of sphere, capsule and box geoms.
 - `body_invweight0`: mean diagonal of J M^-1 J^T over the 3 translational and the 3 rotational rows
   of the body's Jacobian at its centre of mass; a component below mjMINVAL takes the other's value.
@@ -43,54 +44,79 @@ def subtree_mass(
 
 
 @wp.kernel
-def mass_matrix_inverse(
+def mass_matrix_factor(
   mask: wp.array[int],
+  dof_parent: wp.array[int],
   m_rows: wp.array[int],
   m_cols: wp.array[int],
   m_values: wp.array2d[float],
-  work: wp.array3d[wp.float64],
   # Out:
-  minv_out: wp.array3d[float],
+  factor_out: wp.array3d[wp.float64],
 ):
-  """Launch dim N. Entry e of M's lower triangle (`m_cols[e] <= m_rows[e]`) holds `m_values[world, e]`.
+  """Launch dim N. M = L^T D L in float64, MuJoCo's tree-sparse factorisation (no fill-in).
 
-  `work` [nv, nv, N] float64 is scratch for the lower triangle: M, then its Cholesky factor L in place, then L^-1 in
-  place (column by column, each column top-down, so every entry read still holds L); M^-1 = L^-T L^-1. The world is
-  its last axis, so the threads of a warp (neighbouring worlds) read and write neighbouring addresses."""
+  Entry e of M's lower triangle (`m_cols[e] <= m_rows[e]`, the CSR pattern: each dof's row holds its ancestor
+  dofs, `dof_parent` [nv], -1 at a root) holds `m_values[world, e]`. `factor_out` [nv, nv, N] receives D on the
+  diagonal and the unit lower-triangular L at the (dof, ancestor) entries; no other entry is read or written. The
+  leaves are eliminated first, so the work is the sum over dofs of their depth squared, not nv^3. The world is the
+  last axis, so the threads of a warp (neighbouring worlds) read and write neighbouring addresses."""
   world = wp.tid()
   if mask[world] == 0:
     return
-  nv = work.shape[0]
-  for i in range(nv):
-    for j in range(i + 1):
-      work[i, j, world] = wp.float64(0.0)
   for e in range(m_rows.shape[0]):
-    work[m_rows[e], m_cols[e], world] = wp.float64(m_values[world, e])
-  for j in range(nv):
-    diag = work[j, j, world]
-    for k in range(j):
-      diag -= work[j, k, world] * work[j, k, world]
-    diag = wp.sqrt(diag)
-    work[j, j, world] = diag
-    for i in range(j + 1, nv):
-      acc = work[i, j, world]
-      for k in range(j):
-        acc -= work[i, k, world] * work[j, k, world]
-      work[i, j, world] = acc / diag
-  for j in range(nv):
-    work[j, j, world] = wp.float64(1.0) / work[j, j, world]
-    for i in range(j + 1, nv):
-      acc = wp.float64(0.0)
-      for k in range(j, i):
-        acc += work[i, k, world] * work[k, j, world]
-      work[i, j, world] = -acc / work[i, i, world]
-  for a in range(nv):
-    for b in range(a + 1):
-      acc = wp.float64(0.0)
-      for k in range(a, nv):
-        acc += work[k, a, world] * work[k, b, world]
-      minv_out[world, a, b] = float(acc)
-      minv_out[world, b, a] = float(acc)
+    factor_out[m_rows[e], m_cols[e], world] = wp.float64(m_values[world, e])
+  nv = dof_parent.shape[0]
+  for r in range(nv):
+    k = nv - 1 - r
+    diag = factor_out[k, k, world]
+    i = dof_parent[k]
+    while i >= 0:
+      scale = factor_out[k, i, world] / diag
+      j = i
+      while j >= 0:
+        factor_out[i, j, world] = factor_out[i, j, world] - scale * factor_out[k, j, world]
+        j = dof_parent[j]
+      factor_out[k, i, world] = scale
+      i = dof_parent[i]
+
+
+@wp.kernel
+def mass_matrix_inverse(
+  mask: wp.array[int],
+  dof_parent: wp.array[int],
+  factor: wp.array3d[wp.float64],
+  column: wp.array3d[wp.float64],
+  # Out:
+  minv_out: wp.array3d[float],
+):
+  """Launch dim (N, nv): column c of M^-1 = L^-1 D^-1 L^-T e_c from `mass_matrix_factor`'s `factor` [nv, nv, N].
+
+  `column` [N, nv, nv] float64 is scratch, entry [world, i, c] for row i of column c, so the threads of one world's
+  columns (neighbouring threads) touch neighbouring addresses. Each thread walks only the ancestor chains, the sum
+  of the dofs' depths."""
+  world, c = wp.tid()
+  if mask[world] == 0:
+    return
+  nv = dof_parent.shape[0]
+  for i in range(nv):
+    column[world, i, c] = wp.float64(0.0)
+  column[world, c, c] = wp.float64(1.0)
+  i = c
+  while i >= 0:  # L^T x = e_c: only c and its ancestors become non-zero
+    x = column[world, i, c]
+    j = dof_parent[i]
+    while j >= 0:
+      column[world, j, c] = column[world, j, c] - factor[i, j, world] * x
+      j = dof_parent[j]
+    i = dof_parent[i]
+  for i in range(nv):
+    x = column[world, i, c] / factor[i, i, world]
+    j = dof_parent[i]
+    while j >= 0:  # L x = y, top-down: every ancestor j < i is final
+      x -= factor[i, j, world] * column[world, j, c]
+      j = dof_parent[j]
+    column[world, i, c] = x
+    minv_out[world, i, c] = float(x)
 
 
 @wp.kernel
