@@ -1,7 +1,7 @@
 """End-to-end training throughput: env steps/s of the training loop's epoch, split into rollout and update.
 
-Each variant times `--epochs` epochs (after `--warmup`) of `BodyGenPPO` (BodyGen's PPO settings: batch 50 000,
-minibatch 2048, 10 passes) doing the per-epoch work of `Trainer.train`: `collect()`; `build_batch()` + `update()`;
+Each variant times `--epochs` epochs (after `--warmup`) of the `--algo` learner, `BodyGenPPO` or `GeCodePPO` with the
+frozen encoder `--encoder` (BodyGen's PPO settings: batch 50 000, minibatch 2048, 10 passes), doing the per-epoch work of `Trainer.train`: `collect()`; `build_batch()` + `update()`;
 and `end_epoch()` with the logging work (the epoch's stats and losses summed into the pending logging scalars, and
 their one host transfer, as with `--log-every 1`, the default). Each of the three parts is bracketed by device
 synchronisation, which drops the host/device overlap across part boundaries: their sum errs high, not low. Not
@@ -30,12 +30,14 @@ recompiles with a symbolic size. The last column counts what happened during the
 capacity changes, Dynamo graphs compiled; "-": none), read off the learner's state between epochs.
 
     python bench/train_throughput.py --task crawler --num-worlds 4096
+    python bench/train_throughput.py --task crawler --num-worlds 4096 --algo gecode --encoder runs/rae/crawler/encoder.pt
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import gc
 import itertools
 import time
@@ -47,11 +49,11 @@ wp.config.log_level = wp.LOG_WARNING
 
 from arg_checks import require_at_least, require_minibatch_fits  # noqa: E402
 
-from gecode_warp.config import PPOConfig, TrainConfig  # noqa: E402
+from gecode_warp.config import GeCodeConfig, PPOConfig, TrainConfig  # noqa: E402
 from gecode_warp.devices import default_device  # noqa: E402
 from gecode_warp.ppo.bodygen import BodyGenPPO  # noqa: E402
 from gecode_warp.tasks import TASK_NAMES  # noqa: E402
-from gecode_warp.train import Trainer, add_pending, pending_totals  # noqa: E402
+from gecode_warp.train import Trainer, add_pending, make_learner, pending_totals  # noqa: E402
 
 
 def sync(device: torch.device) -> None:
@@ -87,6 +89,10 @@ def epoch(ppo: BodyGenPPO) -> None:
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--task", choices=TASK_NAMES, default="crawler")
+  parser.add_argument("--algo", choices=["bodygen", "gecode"], default="bodygen")
+  parser.add_argument(
+    "--encoder", default=None, help="GeCode's frozen RAE encoder (default as the trainer: runs/rae/TASK/encoder.pt)"
+  )
   parser.add_argument("--num-worlds", type=int, default=4096)
   parser.add_argument("--device", default=default_device())
   parser.add_argument("--seed", type=int, default=0, help="seed of the env, the networks and the actions")
@@ -127,12 +133,13 @@ def main() -> None:
   trainer = Trainer(
     TrainConfig(
       task=args.task,
-      algo="bodygen",
+      algo=args.algo,
       num_worlds=args.num_worlds,
       device=args.device,
       step_graph=args.step_graph,
       seed=args.seed,
       ppo=PPOConfig(**ppo_args, cuda_graphs=False, pack_rows=False),
+      gecode=GeCodeConfig(encoder=args.encoder),
     )
   )
   env = trainer.env
@@ -150,10 +157,10 @@ def main() -> None:
     " timed epochs.\n"
   )
   print(
-    "| task | worlds | device | env graph | update | matmul | rows | networks | horizon | trained states/epoch"
+    "| task | algo | worlds | device | env graph | update | matmul | rows | networks | horizon | trained states/epoch"
     " (design) | minibatch steps/epoch | rollout s/epoch | update s/epoch | end_epoch + log s/epoch |"
     " steps/s (rollout) | steps/s (train) | 50 M run (min) | timed-epoch events |"
-    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
   for mode, precision, rows, networks in itertools.product(modes, args.matmul, args.rows, args.compile):
     torch.set_float32_matmul_precision("high" if precision == "bf16" else precision)
@@ -170,11 +177,11 @@ def main() -> None:
       torch.cuda.empty_cache()
     torch._dynamo.reset()
     torch.manual_seed(args.seed)
-    trainer.ppo = BodyGenPPO(env, cfg)
+    trainer.ppo = make_learner(env, dataclasses.replace(trainer.cfg, ppo=cfg))
     # networks, optimisers, normalisers, env, waiting design states, RNG; a copy, since the optimisers adopt the
     # state's tensors (Optimizer.load_state_dict keeps tensors already on the device) and step them in place
     trainer.load_state_dict(copy.deepcopy(snapshot))
-    row = f"| {args.task} | {args.num_worlds} | {name} | {env_graph} | {mode} | {precision} | {rows} | {networks} "
+    row = f"| {args.task} | {args.algo} | {args.num_worlds} | {name} | {env_graph} | {mode} | {precision} | {rows} | {networks} "
     measure(args, trainer.ppo, row)
 
 

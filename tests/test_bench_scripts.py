@@ -26,6 +26,9 @@ from torch.profiler import ProfilerActivity
 from gecode_warp.design import DesignSpace
 from gecode_warp.env import STAGE_CONTROL
 from gecode_warp.export import export_mjcf
+from gecode_warp.morphogene.rae import RAE, RAEConfig, save_encoder
+from gecode_warp.ppo.bodygen import BodyGenPPO
+from gecode_warp.ppo.gecode import GeCodePPO
 from gecode_warp.superset import compile_slot_model
 from gecode_warp.tasks import get_task
 
@@ -598,13 +601,14 @@ def test_log_transfer():
     ),
   ],
 )
-def test_train_throughput_variants(monkeypatch, capsys, argv, settle, variants):
-  """`--settle` training epochs (faked: an Adam step of the policy) make the snapshot; then one learner per update mode
-  x matmul x rows x networks (CPU default: eager, fp32 "highest", packed, eager), in that order, each built with its
-  PPOConfig flags (batch 160, minibatch 32, 2 passes), under its float32 matmul precision (bf16: "high"), started from
-  a fresh copy of the snapshot: its policy and Adam state are the settled ones even after an earlier variant stepped
-  its own Adam state in place. Its row starts with task, worlds, device, env graph and the variant; the header has
-  the 18 columns that `measure`'s rows fill."""
+@pytest.mark.parametrize("algo", ["bodygen", "gecode"])
+def test_train_throughput_variants(monkeypatch, capsys, tmp_path, argv, settle, variants, algo):
+  """`--settle` training epochs (faked: an Adam step of the policy) make the snapshot; then one `--algo` learner per
+  update mode x matmul x rows x networks (CPU default: eager, fp32 "highest", packed, eager), in that order, each
+  built with its PPOConfig flags (batch 160, minibatch 32, 2 passes), under its float32 matmul precision (bf16:
+  "high"), started from a fresh copy of the snapshot: its policy and Adam state are the settled ones even after an
+  earlier variant stepped its own Adam state in place. GeCode's learners load `--encoder`. Its row starts with task,
+  algo, worlds, device, env graph and the variant; the header has the 19 columns that `measure`'s rows fill."""
   tt = bench("train_throughput")
   settled, measured = [], []
 
@@ -620,19 +624,26 @@ def test_train_throughput_variants(monkeypatch, capsys, argv, settle, variants):
     for s in ppo.policy_opt.state.values():
       s["exp_avg"].add_(1.0)
     policy = {k: v.clone() for k, v in ppo.policy.state_dict().items()}
-    measured.append((row, ppo.cfg, torch.get_float32_matmul_precision(), policy, adam))
+    measured.append((row, ppo, torch.get_float32_matmul_precision(), policy, adam))
 
   monkeypatch.setattr(tt, "epoch", epoch)
   monkeypatch.setattr(tt, "measure", measure)
   sizes = ["--batch", 160, "--minibatch", 32, "--passes", 2]
+  if algo == "gecode":
+    encoder = tmp_path / "encoder.pt"
+    save_encoder(encoder, RAE(DesignSpace(get_task("crawler")).num_slots, RAEConfig()), RAEConfig(), "crawler")
+    argv = [*argv, "--algo", "gecode", "--encoder", encoder]
   out = run_main(tt, monkeypatch, capsys, "--device", "cpu", "--num-worlds", 8, *sizes, *argv)
-  head = ["task", "worlds", "device", "env graph", "update", "matmul", "rows", "networks", "horizon"]
+  head = ["task", "algo", "worlds", "device", "env graph", "update", "matmul", "rows", "networks", "horizon"]
   head += ["trained states/epoch (design)", "minibatch steps/epoch", "rollout s/epoch", "update s/epoch"]
   head += ["end_epoch + log s/epoch", "steps/s (rollout)", "steps/s (train)", "50 M run (min)", "timed-epoch events"]
   assert table_lines(out)[0] == head
   assert len(settled) == settle
-  assert [m[0] for m in measured] == [f"| crawler | 8 | cpu | - | {m} | {p} | {r} | {n} " for m, p, r, n in variants]
-  for (mode, precision, rows, networks), (_, cfg, matmul, policy, adam) in zip(variants, measured, strict=True):
+  rows = [f"| crawler | {algo} | 8 | cpu | - | {m} | {p} | {r} | {n} " for m, p, r, n in variants]
+  assert [m[0] for m in measured] == rows
+  for (mode, precision, rows, networks), (_, ppo, matmul, policy, adam) in zip(variants, measured, strict=True):
+    cfg = ppo.cfg
+    assert type(ppo) is (GeCodePPO if algo == "gecode" else BodyGenPPO)
     assert (cfg.batch, cfg.minibatch, cfg.passes) == (160, 32, 2)
     assert cfg.cuda_graphs == (mode == "graphs") and cfg.pack_rows == (rows == "packed")
     assert cfg.bf16_autocast == (precision == "bf16") and cfg.compile == (networks == "compiled")
