@@ -29,6 +29,17 @@ def test_adaconcat_equation_and_direct_ablation():
   torch.testing.assert_close(direct(gene, torch.tensor([[0, 5, 7]])), gene[:, None].expand(1, 3, 2))
 
 
+@pytest.mark.parametrize("direct", [False, True])
+def test_adaconcat_of_selected_rows(direct):
+  """Given flat row indices, the conditions of those rows alone: each row's own gene and path index."""
+  torch.manual_seed(0)
+  ada = AdaConcat(gene_dim=4, num_index=8, embed=3, direct=direct)
+  gene, index = torch.randn(3, 4), torch.randint(0, 8, (3, 5))
+  rows = torch.tensor([14, 0, 7, 7, 3])
+  torch.testing.assert_close(ada(gene, index, rows), ada(gene, index).reshape(15, 4)[rows])
+  torch.testing.assert_close(ada(gene, index, rows)[0], ada(gene[2:], index[2:, 4:])[0, 0])
+
+
 def test_diagnostics():
   """Robot 0: limbs (1, 0) and (0, 1) of gene (1, 1), a padded row ignored; robot 1: three limbs of gene (2, 0)."""
   cond = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [9.0, 9.0]], [[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]])

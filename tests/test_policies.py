@@ -50,10 +50,13 @@ def test_transformer_shapes_and_condition():
   out = net(obs, index, valid)
   assert out.shape == (B, L, 64) and out.dtype == torch.float64
   assert torch.all(out[~valid] == 0) and torch.all(out[valid].abs().sum(-1) > 0)
-  cond = torch.randn(B, L, 4, dtype=torch.float64)
+  table = torch.randn(B * L, 4, dtype=torch.float64)
+  cond = lambda rows: table.view(B, L, 4) if rows is None else table[rows]  # noqa: E731
   conditioned = LimbTransformer(9, cond_dim=4).double()
   assert conditioned.input.in_features == 9 and conditioned.reproject.in_features == 64 + 4
   assert conditioned(obs, index, valid, cond).shape == (B, L, 64)
+  packed = conditioned(obs, index, valid, cond, capacity=int(valid.sum()) + 3)  # the condition of the packed rows
+  torch.testing.assert_close(packed, conditioned(obs, index, valid, cond))
   with pytest.raises(ValueError, match="cond_dim"):
     conditioned(obs, index, valid)
   with pytest.raises(ValueError, match="cond_dim"):

@@ -1,9 +1,13 @@
 """Row-saving paths change no numbers: the transformer on valid rows only against the padded one, its root-only
 output against the root row of the full one, and a PPO update with `pack_rows` against one without."""
 
+import functools
+
+import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from gecode_warp.morphogene.genes import AdaConcat
 from gecode_warp.policies import LimbTransformer
 from gecode_warp.policies.transformer import RowPacking
 
@@ -28,19 +32,21 @@ def limb_batch(g: torch.Generator, b: int = 8, n: int = 9, d: int = 11):
 
 
 def test_packed_transformer_matches_padded_forward_and_gradients():
+  """With and without an AdaConcat condition, which the packed stack computes for its packed rows alone."""
   g = torch.Generator().manual_seed(0)
   x, index, valid = limb_batch(g)
-  b, n = valid.shape
-  cond = torch.randn(b, n, 4, generator=g, dtype=torch.float64)
+  gene = torch.randn(valid.shape[0], 4, generator=g, dtype=torch.float64)
   for cond_dim in (0, 4):
     torch.manual_seed(1)
     net = LimbTransformer(11, cond_dim=cond_dim).double()
-    c = cond if cond_dim else None
+    ada = AdaConcat(gene_dim=4).double()
+    c = functools.partial(ada, gene, index) if cond_dim else None
+    params = [*net.parameters(), *ada.parameters()] if cond_dim else list(net.parameters())
     for capacity in (int(valid.sum()), int(valid.sum()) + 5):
       padded, packed = net(x, index, valid, c), net(x, index, valid, c, capacity)
       torch.testing.assert_close(packed, padded, rtol=0, atol=1e-12)
       weights = torch.randn(padded.shape, generator=g, dtype=torch.float64)
-      grads = [torch.autograd.grad((out * weights).sum(), list(net.parameters())) for out in (padded, packed)]
+      grads = [torch.autograd.grad((out * weights).sum(), params) for out in (padded, packed)]
       for a, p in zip(*grads, strict=True):
         torch.testing.assert_close(p, a, rtol=0, atol=1e-10)
 
@@ -95,9 +101,10 @@ def test_root_only_output_matches_the_full_root_row():
       torch.testing.assert_close(r, a, rtol=0, atol=1e-10)
 
 
-def test_packed_update_matches_padded(twin_learners, twin_update, assert_same_networks):
+@pytest.mark.parametrize("algo", ["bodygen", "gecode"])
+def test_packed_update_matches_padded(twin_learners, twin_update, assert_same_networks, algo):
   """Two updates of crawler (design and control minibatches, some mixed) with and without `pack_rows`."""
-  env, padded, packed = twin_learners(pack_rows=True)
+  env, padded, packed = twin_learners(algo, pack_rows=True)
   for epoch in range(2):
     batch, expected, result = twin_update(padded, packed, seed=epoch)
     for key, value in expected.items():

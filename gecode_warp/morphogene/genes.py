@@ -48,7 +48,8 @@ class AdaConcat(nn.Module):
   """Limb-wise condition of a Morphogene [13.3]: e_i = Emb(index_i), [Delta, alpha, beta] = f(e_i),
   G_i = Delta * ((1 + alpha) * G + beta). With `direct=True` (the ablation) every limb gets G.
 
-  forward(gene [B, g], index [B, L] int64) -> [B, L, g].
+  forward(gene [B, g], index [B, L] int64) -> [B, L, g], or, given `rows` [R] int64 (flat indices into the B x L
+  rows, e.g. `RowPacking.read`), the conditions of those rows alone, [R, g].
   """
 
   def __init__(self, gene_dim: int = 32, num_index: int = 256, embed: int = 64, direct: bool = False):
@@ -57,8 +58,11 @@ class AdaConcat(nn.Module):
     self.embedding = nn.Embedding(num_index, embed)
     self.modulation = nn.Linear(embed, 3 * gene_dim)
 
-  def forward(self, gene: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    g = gene[:, None, :].expand(index.shape + (self.gene_dim,))
+  def forward(self, gene: torch.Tensor, index: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    if rows is None:
+      g = gene[:, None, :].expand(index.shape + (self.gene_dim,))
+    else:
+      g, index = gene[rows // index.shape[1]], index.reshape(-1)[rows]
     if self.direct:
       return g
     delta, alpha, beta = self.modulation(self.embedding(index)).chunk(3, dim=-1)

@@ -11,7 +11,8 @@ padded rows contribute nothing [12.2].
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -92,13 +93,16 @@ def _conditioned_stack(
   return LimbTransformer(d_in, cond_dim=genes.gene_dim), AdaConcat(genes.gene_dim, direct=genes.direct)
 
 
-def _condition(net: nn.Module, stage: int, gene: torch.Tensor | None, index: torch.Tensor) -> torch.Tensor | None:
-  """AdaConcat condition [B, L, g] of `net`'s stage stack (None if that stack is unconditioned)."""
+def _condition(
+  net: nn.Module, stage: int, gene: torch.Tensor | None, index: torch.Tensor
+) -> Callable[[torch.Tensor | None], torch.Tensor] | None:
+  """The AdaConcat condition of `net`'s stage stack as `LimbTransformer` takes it (None if that stack is
+  unconditioned): rows -> [B, L, g] or [R, g], computed for the rows the stack runs on."""
   if not net._conditioned[stage]:
     return None
   if gene is None:
     raise ValueError(f"the stage-{stage} stack is gene-conditioned: pass gene [B, g]")
-  return net.ada[stage](gene, index)
+  return functools.partial(net.ada[stage], gene, index)
 
 
 class BodyGenPolicy(nn.Module):

@@ -17,6 +17,8 @@ nothing else).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
 from torch.nn.attention import SDPBackend, sdpa_kernel
@@ -145,7 +147,7 @@ class LimbTransformer(nn.Module):
     num_index: rows of the path-index embedding table (path indices must be < this) [4.5].
     cond_dim: width of an optional per-limb condition (GeCode's AdaConcat output, 0: none). It is
       concatenated to each token after the input projection and the (W + cond_dim)-wide token is
-      re-projected to W before the blocks [13.7].
+      re-projected to W before the blocks [13.7]. It is computed for the rows the layers run on only.
   """
 
   def __init__(
@@ -166,7 +168,7 @@ class LimbTransformer(nn.Module):
     x: torch.Tensor,
     index: torch.Tensor,
     valid: torch.Tensor,
-    cond: torch.Tensor | None = None,
+    cond: Callable[[torch.Tensor | None], torch.Tensor] | None = None,
     capacity: int | None = None,
     root_only: bool = False,
   ) -> torch.Tensor:
@@ -176,7 +178,9 @@ class LimbTransformer(nn.Module):
       x: [B, L, d_in] float rows.
       index: [B, L] int64 path index, in [0, num_index).
       valid: [B, L] bool, the row holds a limb.
-      cond: [B, L, cond_dim] float condition, given exactly when cond_dim > 0.
+      cond: the per-row condition, given exactly when cond_dim > 0: cond(None) -> [B, L, cond_dim] float, and
+        cond(rows) -> [R, cond_dim] for `rows` [R] int64 flat indices into the B x L rows (e.g. a `functools.partial`
+        of `AdaConcat`).
       capacity: run the per-row layers on the valid rows only, packed into this many slots (at least valid.sum(),
         see `RowPacking`); None runs them on all B * L rows.
       root_only: return the root row's features only (row 0, which must be valid).
@@ -191,7 +195,7 @@ class LimbTransformer(nn.Module):
     rows = _same if packing is None else packing.pack
     h = self.input(rows(x)) + self.index_embedding(rows(index[..., None]).squeeze(-1))
     if cond is not None:
-      h = self.reproject(torch.cat([h, rows(cond)], dim=-1))
+      h = self.reproject(torch.cat([h, cond(None if packing is None else packing.read)], dim=-1))
     for block in self.blocks[:-1] if root_only else self.blocks:
       h = block(h, padding, packing)
     if root_only:
