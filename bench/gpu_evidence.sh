@@ -11,11 +11,12 @@
 #   bash bench/gpu_evidence.sh compile   train throughput with the update's networks compiled (--ppo.compile) and
 #                                        eager, rows packed, TF32 and bf16
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (10 min)
+#   bash bench/gpu_evidence.sh split     train throughput of BodyGen and of GeCode (with ENC=), rollout vs update
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 170), R= (RAE seconds, 200; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off), G= (extra train flags, e.g. "--step-graph") and RT= (tasks
 # whose RAE is trained after the runs, e.g. "walker-hard").
 set -u
-mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|core|compile|codesign}
+mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|core|compile|codesign|split}
 OUT=${OUT:-bench/results/gpu_evidence}
 mkdir -p "$OUT/logs"
 : > "$OUT/logs/summary.txt"  # this invocation's runs only
@@ -86,7 +87,13 @@ case $mode in
     done
     run codesign_table 60 python3 bench/codesign_table.py "$OUT/runs/bodygen" "$OUT/runs/gecode"
     for task in $RT; do rae "$task"; done ;;
-  *) echo "unknown mode '$mode' (tests, min, full, update, core, compile, codesign)"; exit 2 ;;
+  split)
+    [ -n "${ENC:-}" ] || { echo "split needs ENC= (GeCode's Crawler encoder)"; exit 1; }
+    for algo in bodygen gecode; do
+      run "split_$algo" 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
+        --update-modes graphs --algo "$algo" --encoder "$ENC"
+    done ;;
+  *) echo "unknown mode '$mode' (tests, min, full, update, core, compile, codesign, split)"; exit 2 ;;
 esac
 for name in "${ran[@]}"; do echo "== $OUT/logs/$name.log"; tail -n 14 "$OUT/logs/$name.log"; done
 cat "$OUT/logs/summary.txt"
