@@ -7,7 +7,9 @@ import pytest
 import torch
 
 from gecode_warp import DesignSpace
+from gecode_warp.morphogene import trees
 from gecode_warp.morphogene.trees import (
+  PAIR_CHUNK,
   canonical_code,
   pairwise_tree_edit_distance,
   topology_classes,
@@ -25,6 +27,30 @@ STAR_3 = "(()())"  # root with two leaves
 def random_codes(task, n, seed):
   space = DesignSpace(task)
   return topology_codes(space, space.random(n, torch.Generator().manual_seed(seed)).slot_active)
+
+
+def random_tree_code(rng, num_nodes):
+  """Canonical code of a random recursive tree of `num_nodes` nodes: node i hangs below a uniform node < i."""
+  parent = np.array([-1] + [int(rng.integers(0, node)) for node in range(1, num_nodes)])
+  children = np.full((num_nodes, num_nodes), -1, dtype=np.int64)
+  for node in range(1, num_nodes):
+    row = children[parent[node]]
+    row[np.argmax(row < 0)] = node
+  return canonical_code(parent, children, np.ones(num_nodes, dtype=bool))
+
+
+def random_tree_codes():
+  """300 codes of random trees of 1-29 nodes: 100 drawn trees, then 200 repeats of them in random order."""
+  rng = np.random.default_rng(9)
+  pool = [random_tree_code(rng, int(n)) for n in rng.integers(1, 30, 100)]
+  return pool + [pool[i] for i in rng.integers(0, len(pool), 200)]
+
+
+def reference_table(codes):
+  """[N, N] int64 distances of `codes` from the Python `tree_edit_distance`, each distinct pair computed once."""
+  distinct = sorted(set(codes))
+  dist = {(a, b): tree_edit_distance(a, b) for i, a in enumerate(distinct) for b in distinct[i + 1 :]}
+  return np.array([[dist.get((min(a, b), max(a, b)), 0) for b in codes] for a in codes], dtype=np.int64)
 
 
 def grow(space, rows_per_step):
@@ -163,8 +189,46 @@ def test_metric_properties():
 
 def test_pairwise_repeats_and_edge_cases():
   assert pairwise_tree_edit_distance([]).shape == (0, 0)
+  assert pairwise_tree_edit_distance([]).dtype == np.int64
+  assert pairwise_tree_edit_distance([PATH_3]).tolist() == [[0]]
+  assert pairwise_tree_edit_distance([STAR_3] * 3).tolist() == [[0] * 3] * 3
+  assert pairwise_tree_edit_distance([LONE_ROOT, ROOT_AND_LEAF]).tolist() == [[0, 1], [1, 0]]
   dist = pairwise_tree_edit_distance([STAR_3, LONE_ROOT, STAR_3, PATH_3])
   assert dist.tolist() == [[0, 2, 0, 2], [2, 0, 2, 2], [0, 2, 0, 2], [2, 2, 2, 0]]
+
+
+def test_kernel_matches_python_on_random_trees():
+  codes = random_tree_codes()
+  sizes = [len(tree_from_code(c)) for c in codes]
+  assert min(sizes) == 1 and max(sizes) == 29
+  assert len(set(codes)) == 91  # the pool itself repeats a few small trees
+  dist = pairwise_tree_edit_distance(codes)
+  assert dist.shape == (300, 300) and dist.dtype == np.int64
+  assert np.array_equal(dist, reference_table(codes))
+  assert dist.max() == 28 and np.count_nonzero(dist == 0) == 1376  # 300 on the diagonal, the rest repeats
+  assert np.array_equal(dist == 0, np.array([[a == b for b in codes] for a in codes]))
+
+
+def test_kernel_chunks_agree(monkeypatch):
+  codes = random_tree_codes()
+  expected = pairwise_tree_edit_distance(codes)
+  num_pairs = len(set(codes)) * (len(set(codes)) - 1) // 2
+  assert num_pairs == 4095 and num_pairs < PAIR_CHUNK
+  # 4 full launches and a partial one of 95 pairs
+  assert np.array_equal(pairwise_tree_edit_distance(codes, chunk=1000), expected)
+  monkeypatch.setattr(trees, "SCRATCH_BYTES", 1)  # the scratch cap wins over `chunk`: one pair per launch
+  few = codes[:40]
+  assert np.array_equal(pairwise_tree_edit_distance(few), expected[:40, :40])
+  with pytest.raises(ValueError, match="chunk"):
+    pairwise_tree_edit_distance(codes, chunk=0)
+
+
+def test_kernel_on_trees_of_40_nodes():
+  path, star = "(" * 40 + ")" * 40, "(" + "()" * 39 + ")"
+  codes = [path, star, LONE_ROOT, path, PATH_3]
+  dist = pairwise_tree_edit_distance(codes, chunk=2)
+  assert np.array_equal(dist, reference_table(codes))
+  assert dist[0, 1] == 2 * 38 and dist[0, 2] == 39  # star: keep root and one leaf; lone root: delete 39 nodes
 
 
 @pytest.mark.parametrize("task", ["crawler", "walker-hard"])
@@ -193,8 +257,9 @@ def test_agrees_with_zss(task):
 
 
 def test_pairwise_timing():
-  codes = random_codes("crawler", 64, 8)
-  tree_edit_distance.cache_clear()
+  pairwise_tree_edit_distance([LONE_ROOT, STAR_3])  # compile or load the kernel outside the timing
+  codes = random_codes("crawler", 5000, 8)
+  assert len(set(codes)) == 349  # 60726 distinct pairs, about 11 s in the Python `tree_edit_distance`
   start = time.perf_counter()
   pairwise_tree_edit_distance(codes)
-  assert time.perf_counter() - start < 5.0
+  assert time.perf_counter() - start < 3.0

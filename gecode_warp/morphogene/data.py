@@ -40,6 +40,8 @@ def morphology_vectors(space: DesignSpace, state: DesignState) -> tuple[torch.Te
 class TreeDistanceTable:
   """Tree-edit distances between all pairs of topology classes, computed once on the host and kept on the device.
 
+  The table is built by `pairwise_tree_edit_distance`'s Warp kernel on the CPU device, so no GPU is needed.
+
   Args:
     class_codes: K canonical codes, one per class id 0..K-1.
     device: where the table is kept.

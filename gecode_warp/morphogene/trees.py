@@ -8,7 +8,9 @@ order), and the tree-edit distance is the unit-cost insert/delete Zhang-Shasha d
 two trees in that order (nodes are unlabelled, so relabelling is free). That is a metric on the
 topology classes and an upper bound on the (NP-hard) unordered edit distance.
 
-Everything here runs on the host; codes are cached per slot pattern and distances per code pair.
+Codes are computed on the host and cached per slot pattern. `tree_edit_distance` is the pure-Python reference
+(cached per code pair); `pairwise_tree_edit_distance` computes whole tables with the same recursion in a Warp kernel,
+one thread per pair, on the host CPU by default.
 """
 
 from __future__ import annotations
@@ -18,10 +20,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+import warp as wp
+
+from ..kernels import tree_edit
 
 if TYPE_CHECKING:
   from ..design import DesignSpace
   from ..slots import SlotTree
+
+PAIR_CHUNK = 16384
+"""Most pairs per launch of `pairwise_tree_edit_distance`'s kernel."""
+SCRATCH_BYTES = 2**27
+"""Most bytes of per-pair DP scratch per launch: chunks shrink below `PAIR_CHUNK` for trees of over 31 nodes."""
 
 
 def canonical_code(parent: np.ndarray, children: np.ndarray, active: np.ndarray) -> str:
@@ -176,16 +186,49 @@ def tree_edit_distance(code_a: str, code_b: str) -> int:
   return tree_dist[-1][-1]
 
 
-def pairwise_tree_edit_distance(codes: list[str]) -> np.ndarray:
+def pairwise_tree_edit_distance(codes: list[str], device: wp.DeviceLike = "cpu", chunk: int = PAIR_CHUNK) -> np.ndarray:
   """[N, N] int64 tree-edit distances between all pairs of `codes` (symmetric, 0 on the diagonal).
 
-  Each distinct pair of distinct codes is computed once, through `tree_edit_distance`'s cache.
+  Each distinct unordered pair of distinct codes is computed once by the `zhang_shasha` Warp kernel on `device`, at
+  most `chunk` pairs per launch (fewer where the scratch would exceed `SCRATCH_BYTES`); the values equal
+  `tree_edit_distance`'s. `device` is a Warp device; the table is returned on the host either way.
   """
+  if chunk < 1:
+    raise ValueError(f"chunk must be >= 1 pairs, got {chunk}")
   position: dict[str, int] = {}
   index = np.array([position.setdefault(c, len(position)) for c in codes], dtype=np.int64)
   distinct = list(position)
   table = np.zeros((len(distinct), len(distinct)), dtype=np.int64)
-  for a in range(len(distinct)):
-    for b in range(a + 1, len(distinct)):
-      table[a, b] = table[b, a] = tree_edit_distance(distinct[a], distinct[b])
+  pair_a, pair_b = np.triu_indices(len(distinct), 1)
+  if len(pair_a):
+    table[pair_a, pair_b] = table[pair_b, pair_a] = _pair_distances(distinct, pair_a, pair_b, device, chunk)
   return table[np.ix_(index, index)]
+
+
+def _pair_distances(
+  codes: list[str], pair_a: np.ndarray, pair_b: np.ndarray, device: wp.DeviceLike, chunk: int
+) -> np.ndarray:
+  """[P] int32 distances between codes[pair_a[p]] and codes[pair_b[p]] (`pair_a`, `pair_b`: [P] int64, P >= 1)."""
+  leftmosts = [_parse(c)[1] for c in codes]
+  width = max(map(len, leftmosts))
+  leftmost = np.zeros((len(codes), width), dtype=np.int32)
+  keyroots = np.zeros((len(codes), width), dtype=np.int32)
+  num_keyroots = np.zeros(len(codes), dtype=np.int32)
+  for t, lm in enumerate(leftmosts):
+    roots = _keyroots(lm)
+    leftmost[t, : len(lm)] = lm
+    keyroots[t, : len(roots)] = roots
+    num_keyroots[t] = len(roots)
+  num_pairs = len(pair_a)
+  size = max(1, min(chunk, num_pairs, SCRATCH_BYTES // (4 * (width**2 + (width + 1) ** 2))))
+  ints = lambda a: wp.array(np.asarray(a, dtype=np.int32), dtype=int, device=device)  # noqa: E731
+  pairs = [ints(pair_a), ints(pair_b)]
+  trees = [ints(leftmost), ints([len(lm) for lm in leftmosts]), ints(keyroots), ints(num_keyroots)]
+  scratch = [
+    wp.empty(shape, dtype=int, device=device) for shape in [(size, width, width), (size, width + 1, width + 1)]
+  ]
+  out = wp.empty(num_pairs, dtype=int, device=device)
+  for start in range(0, num_pairs, size):
+    dim = min(size, num_pairs - start)
+    wp.launch(tree_edit.zhang_shasha, dim=dim, inputs=[*pairs, start, *trees, *scratch], outputs=[out], device=device)
+  return out.numpy()
