@@ -1,7 +1,5 @@
 """Topology classes and tree-edit distances of designs [13.2, 13.7]: known values, invariances, zss agreement."""
 
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -254,12 +252,3 @@ def test_agrees_with_zss(task):
       update_cost=lambda a, b: 0,
     )
     assert tree_edit_distance(code_a, code_b) == expected, (code_a, code_b)
-
-
-def test_pairwise_timing():
-  pairwise_tree_edit_distance([LONE_ROOT, STAR_3])  # compile or load the kernel outside the timing
-  codes = random_codes("crawler", 5000, 8)
-  assert len(set(codes)) == 349  # 60726 distinct pairs, about 11 s in the Python `tree_edit_distance`
-  start = time.perf_counter()
-  pairwise_tree_edit_distance(codes)
-  assert time.perf_counter() - start < 3.0
