@@ -102,6 +102,8 @@ def table_lines(out: str) -> list[list[str]]:
 
 
 USAGE_ERRORS = [
+  # rae_dataset: an empty data set has no classes to time
+  ("rae_dataset", "MorphologyDataset", ["--designs", "0"], "--designs must be at least 1, got 0"),
   # env_throughput: timed steps, exported designs and the CPU seconds (the GPU/CPU ratio divides by them) must be
   # positive and the warm-up must load the kernels
   ("env_throughput", "bench_config", ["--steps", "0"], "--steps must be at least 1, got 0"),
@@ -1196,3 +1198,29 @@ def test_sync_check_needs_cuda(monkeypatch, capsys):
   monkeypatch.setattr(sc.torch.cuda, "is_available", lambda: False)
   with pytest.raises(SystemExit, match="sync_check needs CUDA"):
     run_main(sc, monkeypatch, capsys, "--warmup", 3, "--step-graph")
+
+
+# ------------------------------------------------------------------------------------------------------- rae_dataset
+
+
+def test_rae_dataset_table(monkeypatch, capsys):
+  """One row per task: designs, device, the data set's class count (as `MorphologyDataset` finds it) and the two
+  timings, the second of a table rebuilt from the data set's class codes."""
+  rd = bench("rae_dataset")
+  built = []
+
+  class Table(rd.TreeDistanceTable):
+    def __init__(self, codes, device):
+      super().__init__(codes, device)
+      built.append((codes, self.table))
+
+  monkeypatch.setattr(rd, "TreeDistanceTable", Table)
+  out = run_main(rd, monkeypatch, capsys, "--tasks", "cheetah", "walker-regular", "--designs", 300)
+  head, _, *rows = table_lines(out)
+  assert head == ["task", "designs", "device", "classes", "data set s", "distance table s"]
+  space = DesignSpace(get_task("cheetah"), CPU)
+  data = rd.MorphologyDataset(space, 300, torch.Generator().manual_seed(0))
+  assert rows[0][:4] == ["cheetah", "300", "cpu", str(data.num_classes)]
+  assert [row[0] for row in rows] == ["cheetah", "walker-regular"]
+  assert all(float(v) >= 0 for row in rows for v in row[4:])
+  assert built[0][0] == data.class_codes and torch.equal(built[0][1], data.distances.table)
