@@ -1,14 +1,14 @@
 """End-to-end training throughput: env steps/s of the training loop's epoch, split into rollout and update.
 
 Each variant times `--epochs` epochs (after `--warmup`) of the `--algo` learner, `BodyGenPPO` or `GeCodePPO` with the
-frozen encoder `--encoder` (BodyGen's PPO settings: batch 50 000, minibatch 2048, 10 passes), doing the per-epoch work of `Trainer.train`: `collect()`; `build_batch()` + `update()`;
-and `end_epoch()` with the logging work (the epoch's stats and losses summed into the pending logging scalars, and
-their one host transfer, as with `--log-every 1`, the default). Each of the three parts is bracketed by device
-synchronisation, which drops the host/device overlap across part boundaries: their sum errs high, not low. Not
-timed, and so left out of the extrapolated wall-clock of a 50 M-interaction run (target on one H100: at most 20
-minutes): the checkpoint every 10 epochs (networks, optimisers, env and waiting design states to the host, then
-`torch.save`), the deterministic evaluation every 100 epochs (`--eval-episodes` episodes in a fresh env), and the
-log line and TensorBoard write (host only).
+frozen encoder `--encoder` (BodyGen's PPO settings: batch 50 000, minibatch 2048, 10 passes), doing the per-epoch work
+of `Trainer.train`: `collect()`; `build_batch()` + `update()`; and `end_epoch()` with the logging work (the epoch's
+stats and losses summed into the pending logging scalars, and their one host transfer, as with `--log-every 1`, the
+default). Each of the three parts is bracketed by device synchronisation, which drops the host/device overlap across
+part boundaries: their sum errs high, not low. Not timed, and so left out of the extrapolated wall-clock of a 50
+M-interaction run (target on one H100: at most 20 minutes): the checkpoint every 10 epochs (networks, optimisers, env
+and waiting design states to the host, then `torch.save`), the deterministic evaluation every 100 epochs
+(`--eval-episodes` episodes in a fresh env), and the log line and TensorBoard write (host only).
 
 On CUDA it measures the update both with CUDA-graphed minibatch steps and fully eager (the baseline), for every
 float32 matmul precision in `--matmul` (bf16: TF32 matmuls under bfloat16 autocast, `--ppo.bf16-autocast`), row
@@ -30,7 +30,7 @@ recompiles with a symbolic size. The last column counts what happened during the
 capacity changes, Dynamo graphs compiled; "-": none), read off the learner's state between epochs.
 
     python bench/train_throughput.py --task crawler --num-worlds 4096
-    python bench/train_throughput.py --task crawler --num-worlds 4096 --algo gecode --encoder runs/rae/crawler/encoder.pt
+    python bench/train_throughput.py --task crawler --num-worlds 4096 --algo gecode --encoder RUN/encoder.pt
 """
 
 from __future__ import annotations
@@ -181,7 +181,8 @@ def main() -> None:
     # networks, optimisers, normalisers, env, waiting design states, RNG; a copy, since the optimisers adopt the
     # state's tensors (Optimizer.load_state_dict keeps tensors already on the device) and step them in place
     trainer.load_state_dict(copy.deepcopy(snapshot))
-    row = f"| {args.task} | {args.algo} | {args.num_worlds} | {name} | {env_graph} | {mode} | {precision} | {rows} | {networks} "
+    variant = f"| {env_graph} | {mode} | {precision} | {rows} | {networks} "
+    row = f"| {args.task} | {args.algo} | {args.num_worlds} | {name} {variant}"
     measure(args, trainer.ppo, row)
 
 
