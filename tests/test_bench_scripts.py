@@ -610,7 +610,8 @@ def test_train_throughput_variants(monkeypatch, capsys, tmp_path, argv, settle, 
   built with its PPOConfig flags (batch 160, minibatch 32, 2 passes), under its float32 matmul precision (bf16:
   "high"), started from a fresh copy of the snapshot: its policy and Adam state are the settled ones even after an
   earlier variant stepped its own Adam state in place. GeCode's learners load `--encoder`. Its row starts with task,
-  algo, worlds, device, env graph and the variant; the header has the 19 columns that `measure`'s rows fill."""
+  algo, worlds, device, env graph and the variant; the header and its separator line have the 19 columns that
+  `measure`'s rows fill."""
   tt = bench("train_throughput")
   settled, measured = [], []
 
@@ -639,7 +640,7 @@ def test_train_throughput_variants(monkeypatch, capsys, tmp_path, argv, settle, 
   head = ["task", "algo", "worlds", "device", "env graph", "update", "matmul", "rows", "networks", "horizon"]
   head += ["trained states/epoch (design)", "minibatch steps/epoch", "rollout s/epoch", "update s/epoch"]
   head += ["end_epoch + log s/epoch", "steps/s (rollout)", "steps/s (train)", "50 M run (min)", "timed-epoch events"]
-  assert table_lines(out)[0] == head
+  assert table_lines(out)[:2] == [head, ["---"] * 19]
   assert len(settled) == settle
   rows = [f"| crawler | {algo} | 8 | cpu | - | {m} | {p} | {r} | {n} " for m, p, r, n in variants]
   assert [m[0] for m in measured] == rows
@@ -1224,3 +1225,31 @@ def test_rae_dataset_table(monkeypatch, capsys):
   assert [row[0] for row in rows] == ["cheetah", "walker-regular"]
   assert all(float(v) >= 0 for row in rows for v in row[4:])
   assert built[0][0] == data.class_codes and torch.equal(built[0][1], data.distances.table)
+
+
+@pytest.mark.parametrize(("argv", "seed"), [([], 0), (["--seed", 3], 3)])
+def test_rae_dataset_defaults_seed_and_timings(monkeypatch, capsys, argv, seed):
+  """By default crawler and walker-hard, each of the paper's 100 000 designs, drawn from a generator seeded with
+  `--seed` (default 0). The data set column times the data set alone (faked: 12 s, on a 40-design data set), the
+  table column the rebuilt table alone (faked: 0.25 s)."""
+  rd = bench("rae_dataset")
+  clock, drawn = Clock(), []
+  real = rd.MorphologyDataset
+
+  def dataset(space, size, generator):
+    drawn.append((size, generator.initial_seed()))
+    clock.advance(12.0)
+    return real(space, 40, generator)
+
+  class Table(rd.TreeDistanceTable):
+    def __init__(self, codes, device):
+      super().__init__(codes, device)
+      clock.advance(0.25)
+
+  monkeypatch.setattr(rd, "time", clock)
+  monkeypatch.setattr(rd, "MorphologyDataset", dataset)
+  monkeypatch.setattr(rd, "TreeDistanceTable", Table)
+  _, _, *rows = table_lines(run_main(rd, monkeypatch, capsys, *argv))
+  assert drawn == [(100_000, seed)] * 2
+  assert [row[:3] for row in rows] == [["crawler", "100,000", "cpu"], ["walker-hard", "100,000", "cpu"]]
+  assert [row[4:] for row in rows] == [["12.0", "0.25"]] * 2

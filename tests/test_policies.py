@@ -1,5 +1,6 @@
 """MoSAT stack and BodyGen networks [12.2]: shapes, padding, equivariance, log-probabilities, sampling, sizes."""
 
+import functools
 import math
 
 import pytest
@@ -9,7 +10,7 @@ from torch.distributions import Categorical, Normal
 
 from gecode_warp import get_task
 from gecode_warp.env import STAGE_CONTROL, EnvActions
-from gecode_warp.policies import BodyGenCritic, BodyGenPolicy, LimbTransformer
+from gecode_warp.policies import BodyGenCritic, BodyGenPolicy, GeneConditioning, LimbTransformer
 from gecode_warp.policies.transformer import _Block
 
 CRAWLER = get_task("crawler")
@@ -268,6 +269,33 @@ def test_gene_conditioning():
   critic = BodyGenCritic(spec, GeneConditioning())
   v1, v2 = critic(obs.float(), index, valid, stage, gene), critic(obs.float(), index, valid, stage, -gene)
   assert not torch.allclose(v1, v2)
+
+
+def test_each_stage_is_conditioned_by_its_own_adaconcat_of_each_rows_path_index():
+  """Every stack gene-conditioned: stage s's distribution is its head on its stack under the condition
+  AdaConcat_s(gene, index), each row's condition from its robot's gene and its own path index, padded and packed
+  (capacity = valid rows) alike. The three AdaConcats differ, so reading another stage's, or another row's index,
+  changes the numbers."""
+  torch.manual_seed(0)
+  policy = BodyGenPolicy(CRAWLER, GeneConditioning()).double()
+  obs, index, valid, _ = batch()
+  gene = torch.randn(B, 32, dtype=torch.float64)
+  design = policy.design_rows(obs)
+  nets = [
+    (policy.topology, policy.topology_head, design),
+    (policy.attribute, policy.attribute_head, design),
+    (policy.control, policy.control_head, obs),
+  ]
+  conds = [policy.ada[s](gene, index) for s in range(3)]
+  assert all(not torch.allclose(conds[s], conds[t]) for s, t in [(0, 1), (0, 2), (1, 2)])
+  for s, (stack, head, rows) in enumerate(nets):
+    out = head(stack(rows, index, valid, functools.partial(policy.ada[s], gene, index)))
+    want = [Categorical(logits=out).logits, out, out.squeeze(-1)][s]
+    for capacity in (None, int(valid.sum())):
+      dist = policy.distribution(s, obs, index, valid, gene, capacity)
+      got = dist.logits if s == 0 else dist.mean
+      assert got.shape == want.shape
+      torch.testing.assert_close(got[valid], want[valid], rtol=1e-9, atol=1e-9)
 
 
 def test_design_stacks_read_the_depth_one_hot_and_the_five_latents():

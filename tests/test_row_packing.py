@@ -83,6 +83,29 @@ def test_packing_passes_gradients_back_by_gathers():
   torch.testing.assert_close(grads[1], grads[0], rtol=0, atol=1e-12)
 
 
+def test_packed_transformer_asks_its_condition_for_the_packed_rows_only():
+  """With a capacity the condition is called once, with `RowPacking.read` (capacity flat row indices, unused slots
+  reading row 0), never for all B x L rows; without one, once with None (all rows)."""
+  g = torch.Generator().manual_seed(0)
+  x, index, valid = limb_batch(g)
+  gene = torch.randn(valid.shape[0], 4, generator=g, dtype=torch.float64)
+  ada = AdaConcat(gene_dim=4).double()
+  asked = []
+
+  def cond(rows):
+    asked.append(rows)
+    return ada(gene, index, rows)
+
+  net = LimbTransformer(11, cond_dim=4).double()
+  capacity = int(valid.sum()) + 5
+  net(x, index, valid, cond, capacity)
+  assert len(asked) == 1 and asked[0] is not None and asked[0].shape == (capacity,)
+  assert torch.equal(asked[0], RowPacking(valid, capacity).read)
+  assert torch.equal(asked[0][-5:], torch.zeros(5, dtype=torch.int64))
+  net(x, index, valid, cond)
+  assert len(asked) == 2 and asked[1] is None
+
+
 def test_root_only_output_matches_the_full_root_row():
   g = torch.Generator().manual_seed(2)
   x, index, valid = limb_batch(g)

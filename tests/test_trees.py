@@ -221,6 +221,34 @@ def test_kernel_chunks_agree(monkeypatch):
     pairwise_tree_edit_distance(codes, chunk=0)
 
 
+def test_kernel_scratch_is_sized_by_pairs_and_bytes(monkeypatch):
+  """4 distinct trees of at most 3 nodes make 6 pairs, each with [3, 3] + [4, 4] int32 = 100 bytes of DP scratch.
+  The scratch holds min(chunk, pairs, SCRATCH_BYTES // 100) pairs: 6 by default (not `chunk`'s 16384), 4 under a
+  400-byte cap (launches of 4 and 2 pairs), 1 under `chunk=1` (6 launches); the table is the same each time."""
+  launches, scratch = [], []
+  launch, empty = trees.wp.launch, trees.wp.empty
+
+  def record_launch(kernel, dim, **kwargs):
+    launches.append(dim)
+    return launch(kernel, dim=dim, **kwargs)
+
+  def record_empty(shape, **kwargs):
+    scratch.append(tuple(shape) if isinstance(shape, tuple) else (shape,))
+    return empty(shape, **kwargs)
+
+  monkeypatch.setattr(trees.wp, "launch", record_launch)
+  monkeypatch.setattr(trees.wp, "empty", record_empty)
+  codes = [PATH_3, STAR_3, LONE_ROOT, ROOT_AND_LEAF]
+  expected = reference_table(codes)
+  for cap, chunk, size, dims in [(2**27, PAIR_CHUNK, 6, [6]), (400, PAIR_CHUNK, 4, [4, 2]), (2**27, 1, 1, [1] * 6)]:
+    launches.clear()
+    scratch.clear()
+    monkeypatch.setattr(trees, "SCRATCH_BYTES", cap)
+    assert np.array_equal(pairwise_tree_edit_distance(codes, chunk=chunk), expected)
+    assert scratch == [(size, 3, 3), (size, 4, 4), (6,)]
+    assert launches == dims
+
+
 def test_kernel_on_trees_of_40_nodes():
   path, star = "(" * 40 + ")" * 40, "(" + "()" * 39 + ")"
   codes = [path, star, LONE_ROOT, path, PATH_3]
