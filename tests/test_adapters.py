@@ -230,6 +230,14 @@ def test_flat_action_layout():
     flat_to_env_actions(np.zeros((N, L * 7)), L)
 
 
+def test_flat_topology_rounds_halves_to_even():
+  """The topology column rounds halves to the even class (as `torch.round`): 0.5 -> 0, 1.5 -> 2, 2.5 -> 2, -0.5 -> 0,
+  not half up (which would make 0.5 an add-a-child, class 1)."""
+  flat = torch.zeros(1, 4 * 7)
+  flat.view(1, 4, 7)[0, :, 6] = torch.tensor([0.5, 1.5, 2.5, -0.5])
+  assert flat_to_env_actions(flat, 4).topology.tolist() == [[0, 2, 2, 0]]
+
+
 def _with(array, index, value):
   """A copy of `array` with one entry set."""
   out = array.copy()
@@ -252,6 +260,15 @@ def test_gym_step_rejects_actions_outside_its_space(venv):
   for actions, message in cases:
     with pytest.raises(ValueError, match=message):
       venv.step(actions)
+
+
+def test_gym_step_rejects_the_classes_just_outside_the_three(venv):
+  """The topology classes are exactly 0, 1, 2: the neighbours -1 and 3 are refused like any other integer."""
+  venv.reset(seed=0)
+  good = _zero_gym_actions(venv)
+  for bad in (-1, 3):
+    with pytest.raises(ValueError, match=f"must hold the classes 0, 1, 2, got \\[{bad}\\]"):
+      venv.step({**good, "topology": _with(good["topology"], (0, 1), bad)})
 
 
 def test_rsl_attributes_and_observations():
@@ -304,6 +321,15 @@ def test_rsl_action_columns_drive_the_env():
     if t == 0:  # the topology column of 1.0 added limbs in the design stage
       assert (extras["observations"]["limb_valid"].sum(1) > start_limbs).all()
   assert (extras["observations"]["stage"] == 2).all()
+
+
+def test_rsl_step_checks_the_rows_of_the_flat_layout():
+  """A flat action batch with one row too many is refused by the adapter, which names its own layout
+  [N, L * 7] = [2, 98] (cheetah, L = 14), before it reaches the env."""
+  rsl = RslRlVecEnv(CoDesignEnv(TASK, N, "cpu"))
+  assert rsl.num_actions == 98
+  with pytest.raises(ValueError, match=r"actions must have shape \[2, 98\], got \[3, 98\]"):
+    rsl.step(torch.zeros(N + 1, rsl.num_actions))
 
 
 def test_rsl_returned_observations_are_not_the_env_buffers():

@@ -43,3 +43,44 @@ def test_observations_far_from_the_mean_are_clipped_to_ten_stds():
   torch.testing.assert_close(norm.var, torch.tensor([0.0099], dtype=torch.float64))
   out = norm(torch.tensor([[1000.0], [-1000.0], [0.5]]))
   torch.testing.assert_close(out[:, 0], torch.tensor([10.0, -10.0, 0.49 / np.sqrt(0.0099)], dtype=torch.float32))
+
+
+def test_a_constant_feature_normalises_to_zero_not_nan():
+  """Three float64 samples of 0.1: in float64 E[x^2] - E[x]^2 rounds to -1.7e-18, which must be clamped to a variance
+  of exactly 0 (a negative one has a NaN std). Then x = 0.1 is 0 / (0 + 1e-8) = 0 stds from the mean, and x = 0.2 is
+  0.1 / 1e-8 = 1e7 stds out, clipped to 10 (with no epsilon 0 / 0 would be NaN)."""
+  norm = ObservationNorm(1)
+  norm.update(torch.full((3, 1), 0.1, dtype=torch.float64))
+  assert norm.var.item() == 0.0
+  assert norm(torch.tensor([[0.1], [0.2]]))[:, 0].tolist() == [0.0, 10.0]
+
+
+def test_an_all_masked_update_leaves_the_normaliser_untouched():
+  """Rows with weight 0 are ignored, so a batch of only such rows changes nothing: the fresh normaliser keeps mean 0,
+  variance 1 and count 0 (and stays the identity); a later batch [1, 3] then gives mean 2 and variance 1 exactly."""
+  norm = ObservationNorm(2)
+  norm.update(torch.full((4, 2), float("nan")), torch.zeros(4))
+  assert norm.mean.tolist() == [0.0, 0.0] and norm.var.tolist() == [1.0, 1.0] and norm.count.item() == 0.0
+  x = torch.tensor([[5.0, -7.0]])
+  assert torch.equal(norm(x), x)
+  norm.update(torch.tensor([[1.0, 1.0], [3.0, 3.0]]))
+  assert norm.mean.tolist() == [2.0, 2.0] and norm.var.tolist() == [1.0, 1.0] and norm.count.item() == 2.0
+
+
+def test_one_sample_ends_the_identity():
+  """After one valid row x0 = 2 (count 1, mean 2, variance 0) the normaliser is no longer the identity: 2 maps to
+  0 / 1e-8 = 0 and 3 to 1 / 1e-8 stds, clipped to 10 (a masked second row does not count)."""
+  norm = ObservationNorm(1)
+  norm.update(torch.tensor([[2.0], [float("inf")]]), torch.tensor([1.0, 0.0]))
+  assert norm.count.item() == 1.0 and norm.mean.item() == 2.0 and norm.var.item() == 0.0
+  assert norm(torch.tensor([[2.0], [3.0]]))[:, 0].tolist() == [0.0, 10.0]
+
+
+def test_return_unscale_inverts_scale_exactly_in_float64():
+  """`unscale` multiplies by the same std + 1e-8 that `scale` divides by, so a float64 round trip returns the targets
+  to within rounding (1e-12), not only to the 1e-8 / std ~ 3e-9 that a bare std would give."""
+  scale = ReturnScale()
+  g = torch.tensor([2.0, -4.0, 8.0, 16.0], dtype=torch.float64)
+  scale.update(g)
+  assert 2.0 < scale.std.item() < 10.0
+  torch.testing.assert_close(scale.unscale(scale.scale(g)), g, rtol=1e-12, atol=0.0)

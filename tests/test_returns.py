@@ -272,6 +272,21 @@ def test_a_slot_rewritten_by_the_next_episode_is_not_ready():
   assert data["x"][valid].tolist() == [11.0] and target[valid].tolist() == [5.0]
 
 
+def test_a_later_episode_of_the_slot_keeps_the_earlier_ready_targets():
+  """Each design state keeps the return of *its own* episode. One slot of 2 steps: A records steps 0, 1 (10, 11) and
+  ends with return 5; before the hand-out B rewrites step 0 (99) and ends with return 7. Step 0 trains on 7 and
+  step 1, still A's, on 5 (not on B's 7)."""
+  buf = DesignReturns(1, 2, {"x": ((), torch.float32)}, "cpu", episodes=1)
+  for step in range(2):
+    buf.record(torch.tensor([step]), ONE, {"x": torch.tensor([10.0 + step])})
+  buf.finish(ONE, torch.tensor([5.0]))
+  buf.record(torch.tensor([0]), ONE, {"x": torch.tensor([99.0])})
+  buf.finish(ONE, torch.tensor([7.0]))
+  data, target, valid = buf.take_ready()
+  assert valid.tolist() == [True, True]
+  assert data["x"].tolist() == [99.0, 11.0] and target.tolist() == [7.0, 5.0]
+
+
 def test_episode_slots_are_reused_round_robin():
   """DesignReturns keeps up to `episodes` finished episodes of a world until they are handed out (spec 12.4.5: every
   finished episode's design states train). Two slots: episodes A, B finish, are taken; then C and D both finish
