@@ -3,8 +3,7 @@
 Warms the env up (compiles kernels, captures the physics graph or, with --step-graph, the whole-step graph), then runs
 `--steps` env steps with random actions under `torch.cuda.set_sync_debug_mode("error")`, which
 raises on any synchronising torch call (`.item()`, `nonzero`, device-to-host copies, ...), while counting calls of
-Warp's host synchronisations (`wp.synchronize*`, which torch cannot see; TerrainCrosser's reset lift loop makes them
-by design, `gecode_warp.graphs.DeviceLoop`).
+Warp's host synchronisations (`wp.synchronize*`, which torch cannot see).
 
     python bench/sync_check.py --tasks crawler walker-hard terraincrosser stepper --num-worlds 4096
 """

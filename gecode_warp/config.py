@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from .cli import field_type
-from .tasks import TASK_NAMES, get_task
+from .tasks import TASK_NAMES
 
 _Rule = tuple[Callable[[Any], bool], str]  # (test of a field's value, what the test asks for)
 _POSITIVE: _Rule = (lambda v: v > 0, "> 0")
@@ -186,8 +186,8 @@ class TrainConfig:
   num_worlds: int | None = _help("parallel worlds (default: 4096 on CUDA, 16 on CPU)", default=None)
   device: str | None = _help("torch device (default: cuda if available, else cpu)", default=None)
   step_graph: bool | None = _help(
-    "replay each env step from one CUDA graph, with the eager step's numbers (default: on with CUDA, but for"
-    " TerrainCrosser, whose reset lift syncs with the host; --no-step-graph steps eagerly)",
+    "replay each env step from one CUDA graph, with the eager step's numbers (default: on with CUDA;"
+    " --no-step-graph steps eagerly)",
     default=None,
   )
   nconmax: int | None = _help(
@@ -238,5 +238,3 @@ class TrainConfig:
       eval_episodes=_COUNT,
       eval_every=_NON_NEGATIVE,
     )
-    if self.step_graph and get_task(self.task).lift_step is not None:
-      raise ValueError(f"TrainConfig.step_graph is not available for {self.task}: its reset lift syncs with the host")

@@ -14,9 +14,8 @@ from a CUDA graph. With `step_graph=True` the whole step (physics substeps, our 
 design commit, resets) is one CUDA graph instead, captured at the third step after two eager
 warm-up steps and replayed on static action buffers. It matches the eager step on an H100
 (`tests/test_cuda_graphs.py`); the trainer turns it on with CUDA, the env only when asked.
-TerrainCrosser's raise-until-clear lift is a device loop whose condition is read on the host after each
-iteration (`graphs.DeviceLoop`, one synchronisation per iteration), because its collision body is not known to be
-allocation-free; its step always runs eagerly around the physics graph.
+TerrainCrosser's raise-until-clear lift is a bisection over the raise count with a fixed number of collision passes
+(see `_lift_until_clear`), so it needs no loop condition on the host either.
 
     env = CoDesignEnv("crawler", num_worlds=4096, device="cuda")
     obs = env.reset()
@@ -44,13 +43,12 @@ import warp as wp
 
 from .design import DesignSpace, DesignState
 from .devices import simulation_device
-from .graphs import DeviceLoop
 from .kernels.env_terms import (
   RootLayout,
-  count_iteration,
   height_from_rays,
   height_ray_origins,
-  lift_touching,
+  lift_bisect,
+  lift_candidate,
   make_ground_contact_kernel,
   make_observation_kernel,
   make_reward_kernel,
@@ -62,12 +60,14 @@ STAGE_TOPOLOGY, STAGE_ATTRIBUTE, STAGE_CONTROL = 0, 1, 2
 _REST_LIFT = 100.0
 """Design-stage worlds wait this far above their home pose, clear of every contact."""
 _MAX_LIFTS = 100
-"""TerrainCrosser raise-until-clear stops after this many 0.05 m raises (5 m).
+"""TerrainCrosser raise-until-clear raises at most this many times by 0.05 m (5 m).
 
 No finite state reaches the cap: a TerrainCrosser body ends at most 2.7 m below its root (3 limbs of |o| <= 0.71 m,
-then ext_start <= 0.5 m and radius <= 0.08 m), so it bounds the loop only for a non-finite design, which its first
+then ext_start <= 0.5 m and radius <= 0.08 m), so it bounds the search only for a non-finite design, which its first
 control step terminates.
 """
+_LIFT_PASSES = _MAX_LIFTS.bit_length()
+"""Collision passes of the lift's bisection: they halve [0, _MAX_LIFTS] down to one raise count (2^7 > 101)."""
 _EAGER_STEPS = 2
 """Steps run eagerly on CUDA before the step graph is captured (loading every kernel on the way)."""
 
@@ -145,7 +145,7 @@ class CoDesignEnv:
     seed: seed of the reset noise.
     cuda_graph: replay the physics substeps from a CUDA graph (CUDA only).
     step_graph: replay the whole step from one CUDA graph instead (a ValueError without CUDA and
-      `cuda_graph`, and for TerrainCrosser, whose lift syncs); off unless asked (`TrainConfig` turns it on).
+      `cuda_graph`); off unless asked (`TrainConfig` turns it on).
     nconmax, njmax: contact (pooled) and constraint-row capacity per world (see `SupersetModel`).
   """
 
@@ -165,8 +165,6 @@ class CoDesignEnv:
       raise TypeError(f"task must be a task name or a TaskSpec, got {type(task).__name__}")
     self.spec = get_task(task) if isinstance(task, str) else task
     num_worlds, seed = _integer("num_worlds", num_worlds), _integer("seed", seed)
-    if step_graph and self.spec.lift_step is not None:
-      raise ValueError(f"step_graph=True is not available for {self.spec.name}: its reset lift syncs with the host")
     self.device = simulation_device(device)
     if step_graph and not (cuda_graph and self.device.type == "cuda"):
       raise ValueError(
@@ -284,11 +282,11 @@ class CoDesignEnv:
     if self.spec.lift_step is not None:
       self._touching = torch.zeros(n, dtype=torch.int32, device=dev)
       self._lift_mask = torch.zeros(n, dtype=torch.int32, device=dev)
-      self._lift_count = torch.zeros(1, dtype=torch.int32, device=dev)
-      self._lift_iters = torch.zeros(1, dtype=torch.int32, device=dev)
-      for name in ("_touching", "_lift_mask", "_lift_count", "_lift_iters"):
+      self._lift_low = torch.zeros(n, dtype=torch.int32, device=dev)
+      self._lift_high = torch.zeros(n, dtype=torch.int32, device=dev)
+      self._lift_root_z = torch.zeros(n, dtype=torch.float32, device=dev)
+      for name in ("_touching", "_lift_mask", "_lift_low", "_lift_high", "_lift_root_z"):
         self._wp[name] = wp.from_torch(getattr(self, name))
-      self._lift_loop = DeviceLoop(self._lift_count, self._lift_once)
 
   def _build_kernels(self) -> None:
     mjm = self.sim.mjm
@@ -571,27 +569,34 @@ class CoDesignEnv:
       self._lift_until_clear(worlds)
 
   def _lift_until_clear(self, worlds: torch.Tensor) -> None:
-    """Raise z by lift_step while any ground contact exists, for `worlds` only (device-side loop)."""
-    self._lift_mask.copy_(worlds)
-    self._lift_iters.zero_()
-    self._lift_count.fill_(1)
-    self._lift_loop.run()
+    """Raise z by lift_step while any ground contact exists, for `worlds` only: the first clear raise count k.
 
-  def _lift_once(self) -> None:
-    """One loop body (Warp only): raise the touching worlds, then find who still touches."""
+    Raising a body only moves its geoms up, away from the floor, the platforms and the gaps' walls (the terrain has
+    no overhang), so whether it touches the ground is monotone in k, and bisection over [0, _MAX_LIFTS] finds the
+    same first clear k as raising one step at a time, in a fixed `_LIFT_PASSES` collision passes and no host sync.
+    """
     m, d, w = self.sim.model, self.sim.data, self._wp
-    wp.launch(lift_touching, dim=self.num_worlds, inputs=[w["_touching"], self.spec.lift_step], outputs=[d.qpos])
-    w["_touching"].zero_()
-    w["_lift_count"].zero_()
-    mjw.kinematics(m, d)
-    mjw.collision(m, d)
-    wp.launch(
-      self._ground_kernel,
-      dim=d.naconmax,
-      inputs=[d.nacon, d.contact.geom, d.contact.worldid, d.contact.type, w["_lift_mask"]],
-      outputs=[w["_touching"], w["_lift_count"]],
-    )
-    wp.launch(count_iteration, dim=1, inputs=[_MAX_LIFTS, w["_lift_iters"]], outputs=[w["_lift_count"]])
+    self._lift_mask.copy_(worlds)
+    self._lift_root_z.copy_(self.qpos[:, 1])
+    self._lift_low.zero_()
+    self._lift_high.fill_(_MAX_LIFTS)
+    lift = self.spec.lift_step
+    candidate = (w["_lift_mask"], w["_lift_root_z"], w["_lift_low"], w["_lift_high"], lift)
+    bounds = {"inputs": [w["_lift_mask"], w["_touching"]], "outputs": [w["_lift_low"], w["_lift_high"]]}
+    with wp.ScopedDevice(self.sim.wp_device):
+      for _ in range(_LIFT_PASSES):
+        wp.launch(lift_candidate, dim=self.num_worlds, inputs=candidate, outputs=[d.qpos])
+        w["_touching"].zero_()
+        mjw.kinematics(m, d)
+        mjw.collision(m, d)
+        wp.launch(
+          self._ground_kernel,
+          dim=d.naconmax,
+          inputs=[d.nacon, d.contact.geom, d.contact.worldid, d.contact.type, w["_lift_mask"]],
+          outputs=[w["_touching"]],
+        )
+        wp.launch(lift_bisect, dim=self.num_worlds, **bounds)
+      wp.launch(lift_candidate, dim=self.num_worlds, inputs=candidate, outputs=[d.qpos])
 
   def _physics(self) -> None:
     """frame_skip substeps of mujoco_warp for all worlds (inside the step graph, or a graph of their own)."""

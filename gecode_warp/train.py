@@ -51,7 +51,7 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
   cuda = device.startswith("cuda")
   if cfg.step_graph and not cuda:
     raise ValueError(f"--step-graph replays the env step from a CUDA graph: it needs a CUDA device, not {device}")
-  step_graph = cfg.step_graph if cfg.step_graph is not None else cuda and get_task(cfg.task).lift_step is None
+  step_graph = cfg.step_graph if cfg.step_graph is not None else cuda
   worlds = cfg.num_worlds if cfg.num_worlds is not None else (4096 if cuda else 16)
   gecode = cfg.gecode
   if cfg.algo == "gecode":

@@ -268,10 +268,8 @@ def height_from_rays(dist: wp.array2d[float], h_out: wp.array[float]):
 
 
 def make_ground_contact_kernel(ground_geoms: tuple[int, ...]):
-  """Kernel flagging worlds (mask [N] int32) with a solver contact on a ground geom, launch dim naconmax.
-
-  It adds 1 to count_out[0] for each newly flagged world (TerrainCrosser's raise-until-clear).
-  """
+  """Kernel flagging worlds (mask [N] int32) with a solver contact on a ground geom, launch dim naconmax
+  (TerrainCrosser's raise-until-clear)."""
   g0 = ground_geoms[0]
   g1 = ground_geoms[-1]
 
@@ -284,7 +282,6 @@ def make_ground_contact_kernel(ground_geoms: tuple[int, ...]):
     mask: wp.array[int],
     # Out:
     touching_out: wp.array[int],
-    count_out: wp.array[int],
   ):
     c = wp.tid()
     if c >= nacon[0] or (contact_type[c] & 1) == 0:
@@ -295,23 +292,43 @@ def make_ground_contact_kernel(ground_geoms: tuple[int, ...]):
     geoms = contact_geom[c]
     ground = (geoms[0] >= g0 and geoms[0] <= g1) or (geoms[1] >= g0 and geoms[1] <= g1)
     if ground:
-      if wp.atomic_max(touching_out, w, 1) == 0:
-        wp.atomic_add(count_out, 0, 1)
+      touching_out[w] = 1
 
   return ground_contacts
 
 
 @wp.kernel
-def lift_touching(touching: wp.array[int], lift: float, qpos_out: wp.array2d[float]):
-  """Raise the planar root (rootz, qpos column 1) of touching worlds by `lift`; launch dim N."""
+def lift_candidate(
+  mask: wp.array[int],
+  root_z: wp.array[float],
+  low: wp.array[int],
+  high: wp.array[int],
+  lift: float,
+  # Out:
+  qpos_out: wp.array2d[float],
+):
+  """Launch dim N: put the planar root (rootz, qpos column 1) of each masked world at root_z + k * lift, k the middle
+  (low + high) // 2 of its search interval of raise counts (k = low once the interval is one count)."""
   w = wp.tid()
-  if touching[w] != 0:
-    qpos_out[w, 1] = qpos_out[w, 1] + lift
+  if mask[w] != 0:
+    qpos_out[w, 1] = root_z[w] + float((low[w] + high[w]) // 2) * lift
 
 
 @wp.kernel
-def count_iteration(max_iterations: int, iterations: wp.array[int], count_out: wp.array[int]):
-  """One thread: count a loop iteration and stop the loop (count_out[0] = 0) past the limit."""
-  iterations[0] = iterations[0] + 1
-  if iterations[0] > max_iterations:
-    count_out[0] = 0
+def lift_bisect(
+  mask: wp.array[int],
+  touching: wp.array[int],
+  # Out:
+  low_out: wp.array[int],
+  high_out: wp.array[int],
+):
+  """Launch dim N: halve each masked world's interval [low, high] of raise counts at its tested middle k: the first
+  clear count lies above k if the world touched the ground at k, else at or below it."""
+  w = wp.tid()
+  if mask[w] == 0 or low_out[w] >= high_out[w]:
+    return
+  k = (low_out[w] + high_out[w]) // 2
+  if touching[w] != 0:
+    low_out[w] = k + 1
+  else:
+    high_out[w] = k

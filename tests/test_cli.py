@@ -113,7 +113,6 @@ def test_range_boundaries_are_accepted(cls, argv, name, value):
     ({"seed": 1.5}, "TrainConfig.seed must be an integer, got 1.5"),
     ({"step_graph": 1}, "TrainConfig.step_graph must be None or a bool, got 1"),
     ({"run_dir": None}, "TrainConfig.run_dir must be a string, got None"),
-    ({"step_graph": True, "task": "terraincrosser"}, "TrainConfig.step_graph is not available for terraincrosser"),
     # the type is checked before the range rule: a string is named, not compared (`"4" >= 1`)
     ({"num_worlds": "4"}, "TrainConfig.num_worlds must be None or an integer, got '4'"),
     ({"interactions": "many"}, "TrainConfig.interactions must be an integer, got 'many'"),

@@ -30,7 +30,7 @@ def _world_gap(a: dict, b: dict) -> torch.Tensor:
 
 
 @cuda_only
-@pytest.mark.parametrize("task", ["crawler", "stepper"])
+@pytest.mark.parametrize("task", ["crawler", "stepper", "terraincrosser"])
 def test_graphed_env_step_matches_eager(task):
   """40 steps (design commits, resets, terminations) of the step graph against the same env stepped eagerly.
 

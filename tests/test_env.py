@@ -1,7 +1,6 @@
 """The vectorised co-design env: golden observations, rewards, terminations, resets, parity."""
 
 import math
-import re
 import subprocess
 import sys
 
@@ -11,13 +10,12 @@ import numpy as np
 import pytest
 import torch
 import warp as wp
-from gecode_warp.kernels.env_terms import make_ground_contact_kernel
+from gecode_warp.kernels.env_terms import lift_bisect, lift_candidate, make_ground_contact_kernel
 
 import gecode_warp
 from gecode_warp import TASK_NAMES, DesignSpace, get_task
-from gecode_warp.env import CoDesignEnv, EnvActions
+from gecode_warp.env import _LIFT_PASSES, CoDesignEnv, EnvActions
 from gecode_warp.export import export_mjcf
-from gecode_warp.graphs import DeviceLoop
 from gecode_warp.tasks import paper_variant
 
 
@@ -356,37 +354,70 @@ def test_terraincrosser_lift_is_the_first_clear_multiple_of_005():
   assert ((lift - 0.25).abs() <= 0.005 + 1e-5).all(), lift.tolist()
 
 
-@pytest.mark.parametrize(
-  ("condition", "described"),
-  [
-    (torch.ones(1, dtype=torch.int64), "torch.int64 [1]"),
-    (torch.ones(2, dtype=torch.int32), "torch.int32 [2]"),
-    (torch.ones(0, dtype=torch.int32), "torch.int32 [0]"),
-  ],
-)
-def test_device_loop_takes_a_one_element_int32_condition(condition, described):
-  with pytest.raises(ValueError, match=re.escape(f"condition must be a one-element int32 tensor, got {described}")):
-    DeviceLoop(condition, lambda: None)
+def test_terraincrosser_lift_ends_each_world_at_its_first_clear_raise():
+  """Random TerrainCrosser designs: each world's root ends a whole number k of 0.05 m raises above its reset height,
+  with no solver contact on the ground there and one (for k > 0) a raise lower, checked by collision passes of their
+  own: the bisection's answer is the raise-until-clear rule's [8.5]."""
+  n = 12
+  env = CoDesignEnv("terraincrosser", n, seed=3)
+  env.reset()
+  g = torch.Generator().manual_seed(0)
+  topology = torch.randint(0, 3, (n, env.num_limbs), generator=g)
+  attributes = 2.0 * torch.rand(n, env.num_limbs, 5, generator=g) - 1.0
+  for step in range(6):
+    obs, *_ = env.step(zeros(env, topology=topology if step < 5 else None, attributes=attributes))
+  assert (obs.stage == 2).all()
+  root = env._lift_root_z.clone()
+  k = ((env.qpos[:, 1] - root) / 0.05).round()
+  torch.testing.assert_close(env.qpos[:, 1], root + 0.05 * k, rtol=0, atol=1e-5)
+  assert (k >= 0).all() and (k > 0).sum() >= 3 and (k == 0).any(), k.tolist()
+  sim = env.sim
+  touching = wp.zeros(n, dtype=int, device="cpu")
+  every = wp.array(np.ones(n, dtype=np.int32), dtype=int, device="cpu")
+
+  def ground_contact(raises):
+    env.qpos[:, 1] = root + 0.05 * raises
+    touching.zero_()
+    mjw.kinematics(sim.model, sim.data)
+    mjw.collision(sim.model, sim.data)
+    d = sim.data
+    inputs = [d.nacon, d.contact.geom, d.contact.worldid, d.contact.type, every]
+    wp.launch(env._ground_kernel, dim=d.naconmax, inputs=inputs, outputs=[touching], device="cpu")
+    return torch.as_tensor(touching.numpy()).bool()
+
+  assert not ground_contact(k).any()
+  assert ground_contact(k - 1)[k > 0].all()
 
 
-def test_device_loop_runs_its_body_while_the_condition_is_non_zero():
+def test_lift_bisection_finds_the_first_clear_raise_count():
+  """Worlds whose ground contact ends at raise counts 0, 1, 5, 64 and 100 (touching at k < target): 7 bisection
+  passes over [0, 100] end each masked world's interval at its target, and the last candidate puts its root at
+  z0 + target * 0.05; the unmasked world keeps its z."""
   wp.init()  # when this test runs alone, no env has initialised Warp
-  condition, runs = torch.tensor([3], dtype=torch.int32), []
-
-  def body():
-    runs.append(int(condition[0]))
-    condition.sub_(1)
-
-  DeviceLoop(condition, body).run()
-  assert runs == [3, 2, 1] and int(condition[0]) == 0
+  targets = np.array([0, 1, 5, 64, 100, 7])
+  mask = np.array([1, 1, 1, 1, 1, 0], dtype=np.int32)
+  arr = lambda values, dtype=int: wp.array(np.asarray(values), dtype=dtype, device="cpu")  # noqa: E731
+  low, high = arr(np.zeros(6, dtype=np.int32)), arr(np.full(6, 100, dtype=np.int32))
+  root_z = arr(np.linspace(1.0, 1.5, 6, dtype=np.float32), float)
+  qpos = wp.array(np.full((6, 3), 9.0, dtype=np.float32), dtype=float, device="cpu")
+  candidate = [arr(mask), root_z, low, high, 0.05]
+  for _ in range(_LIFT_PASSES):
+    wp.launch(lift_candidate, dim=6, inputs=candidate, outputs=[qpos], device="cpu")
+    touching = (qpos.numpy()[:, 1] - root_z.numpy()) / 0.05 < targets - 0.5
+    wp.launch(lift_bisect, dim=6, inputs=[arr(mask), arr(touching.astype(np.int32))], outputs=[low, high], device="cpu")
+  wp.launch(lift_candidate, dim=6, inputs=candidate, outputs=[qpos], device="cpu")
+  assert _LIFT_PASSES == 7
+  assert low.numpy()[:5].tolist() == high.numpy()[:5].tolist() == [0, 1, 5, 64, 100]
+  np.testing.assert_allclose(qpos.numpy()[:5, 1], root_z.numpy()[:5] + 0.05 * targets[:5], rtol=0, atol=1e-6)
+  assert qpos.numpy()[5, 1] == 9.0 and (qpos.numpy()[:, [0, 2]] == 9.0).all()
 
 
 def test_only_solver_contacts_on_the_ground_flag_a_world_for_lifting():
   """The raise-until-clear loop counts a contact only if it has the solver (CONSTRAINT) bit, touches a ground geom,
-  lies below nacon and belongs to a masked world; each world is counted once."""
+  lies below nacon and belongs to a masked world."""
   kernel = make_ground_contact_kernel((0, 1))  # ground geoms 0 and 1
   ints = lambda values: wp.array(values, dtype=int, device="cpu")  # noqa: E731
-  touching, count = ints([0, 0, 0, 0, 0]), ints([0])
+  touching = ints([0, 0, 0, 0, 0])
   contacts = [  # (world, geoms, type bits)
     (0, (0, 5), 0),  # filtered out: no CONSTRAINT bit
     (1, (6, 1), 1),  # the last ground geom, second slot
@@ -406,11 +437,10 @@ def test_only_solver_contacts_on_the_ground_flag_a_world_for_lifting():
       ints([c[2] for c in contacts]),
       ints([1, 1, 1, 0, 1]),
     ],
-    outputs=[touching, count],
+    outputs=[touching],
     device="cpu",
   )
   assert touching.numpy().tolist() == [0, 1, 0, 0, 1]
-  assert count.numpy().tolist() == [2]
 
 
 def test_bad_actions_raise():
@@ -428,8 +458,6 @@ def test_bad_actions_raise():
     env.step(zeros(env, topology=torch.zeros(2, 14, dtype=torch.bool)))
   with pytest.raises(ValueError, match="actions.control must be a real floating tensor, got torch.int64"):
     env.step(zeros(env, control=torch.zeros(2, 14, dtype=torch.int64)))
-  with pytest.raises(ValueError, match="(?i)step_graph=True is not available for terraincrosser"):
-    CoDesignEnv("terraincrosser", 2, step_graph=True)
   with pytest.raises(
     ValueError, match="step_graph=True replays the step from a CUDA graph: it needs a CUDA device and"
   ):

@@ -238,7 +238,7 @@ def test_resume_and_eval_refuse_flags_they_would_ignore(tmp_path, capsys):
   ("task", "device", "flag", "expected"),
   [
     ("crawler", "cuda", None, True),
-    ("terraincrosser", "cuda", None, False),  # its reset lift syncs with the host
+    ("terraincrosser", "cuda", None, True),  # its reset lift bisects in a fixed number of passes
     ("crawler", "cuda", False, False),
     ("crawler", "cpu", None, False),
   ],
