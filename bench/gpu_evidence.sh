@@ -54,7 +54,8 @@ case $mode in
     train ;;
   full)
     tests
-    run sync_graph 300 python3 bench/sync_check.py --tasks crawler walker-hard stepper --num-worlds 4096 --warmup 20 --steps 200 --step-graph
+    run sync_graph 360 python3 bench/sync_check.py --tasks crawler walker-hard stepper terraincrosser --num-worlds 4096 \
+      --warmup 20 --steps 200 --step-graph
     run sync_terrain 90 python3 bench/sync_check.py --tasks terraincrosser --num-worlds 4096 --warmup 20 --steps 200
     run commit 90 python3 bench/design_commit.py --tasks crawler --num-worlds 4096 --repeats 50 --commit-repeats 10 --out "$OUT/commit"
     env_sweep env 200 "crawler walker-hard" "1024 4096 8192"
