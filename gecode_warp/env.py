@@ -571,9 +571,10 @@ class CoDesignEnv:
   def _lift_until_clear(self, worlds: torch.Tensor) -> None:
     """Raise z by lift_step while any ground contact exists, for `worlds` only: the first clear raise count k.
 
-    Raising a body only moves its geoms up, away from the floor, the platforms and the gaps' walls (the terrain has
-    no overhang), so whether it touches the ground is monotone in k, and bisection over [0, _MAX_LIFTS] finds the
-    same first clear k as raising one step at a time, in a fixed `_LIFT_PASSES` collision passes and no host sync.
+    Raising a body only moves its geoms up, and the ground is heightfields (no overhang) whose base, at -1.6 m, lies
+    below every geom a design can reach (at most 2.7 m below the root's reset height 1.25 m, see `_MAX_LIFTS`), so
+    whether the body touches the ground is monotone in k. Bisection over [0, _MAX_LIFTS] then finds the same first
+    clear k as raising one step at a time, in a fixed `_LIFT_PASSES` collision passes and no host sync.
     """
     m, d, w = self.sim.model, self.sim.data, self._wp
     self._lift_mask.copy_(worlds)
