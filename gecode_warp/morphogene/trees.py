@@ -8,9 +8,9 @@ order), and the tree-edit distance is the unit-cost insert/delete Zhang-Shasha d
 two trees in that order (nodes are unlabelled, so relabelling is free). That is a metric on the
 topology classes and an upper bound on the (NP-hard) unordered edit distance.
 
-Codes are computed on the host and cached per slot pattern. `tree_edit_distance` is the pure-Python reference
-(cached per code pair); `pairwise_tree_edit_distance` computes whole tables with the same recursion in a Warp kernel,
-one thread per pair, on the host CPU by default.
+Codes are computed on the host and cached per slot pattern. `tree_edit_distance` is the pure-Python reference;
+`pairwise_tree_edit_distance` computes whole tables with the same recursion in a Warp kernel, one thread per pair,
+on the host CPU by default.
 """
 
 from __future__ import annotations
@@ -154,7 +154,6 @@ def _keyroots(leftmost: tuple[int, ...]) -> list[int]:
   return roots[::-1]
 
 
-@lru_cache(maxsize=2**18)
 def tree_edit_distance(code_a: str, code_b: str) -> int:
   """Unit-cost insert/delete edit distance between the trees of two codes, children in code order.
 
