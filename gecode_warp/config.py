@@ -98,7 +98,9 @@ class PPOConfig:
   minibatch: int = _help("minibatch size; each pass is shuffled, then ordered by stage", default=2048)
   batch: int = _help("transitions per epoch (num_worlds x horizon; the horizon is derived)", default=50_000)
   cuda_graphs: bool = _help(
-    "replay single-stage minibatch steps as CUDA graphs (CUDA and one process only)", default=True
+    "replay the update's minibatch steps as CUDA graphs, one per set of stages a minibatch holds (mixed-stage ones run"
+    " every stage's networks on the whole minibatch; CUDA and one process only)",
+    default=True,
   )
   pack_rows: bool = _help(
     "run the update's per-row transformer layers on valid limb rows only (same numbers; the update 1.2x as fast on an"
@@ -112,7 +114,7 @@ class PPOConfig:
     default=False,
   )
   compile: bool = _help(
-    "torch.compile the policy and critic evaluations of the update's single-stage minibatch steps (forward and"
+    "torch.compile the policy and critic evaluations of the update's fixed-shape minibatch steps (forward and"
     " backward; each stage compiles in its first steps, and once more when the packed row capacity first changes;"
     " opt-in until timed on a GPU)",
     default=False,

@@ -82,7 +82,8 @@ def test_graphed_env_step_matches_eager(task):
   ],
 )
 def test_graphed_update_matches_eager(learner, assert_same_networks, algo, pack_rows, bf16, compiled):
-  """Two updates with graphed minibatch steps (compiled networks in them with `compiled`) against eager ones."""
+  """Two updates with graphed minibatch steps (compiled networks in them with `compiled`; mixed-stage minibatches
+  masked) against eager ones (mixed-stage minibatches sliced)."""
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
   cfg = PPOConfig(
@@ -105,5 +106,6 @@ def test_graphed_update_matches_eager(learner, assert_same_networks, algo, pack_
     for key, value in results[0].items():
       torch.testing.assert_close(value, results[1][key], msg=key, **tol)
     assert_same_networks(eager, graphed, **tol)
-  control = 2
+  control = (2,)
   assert control in graphed.graphs.graphs and graphed.graphs.warmed[control] == WARMUP
+  assert any(len(stages) > 1 for stages in graphed.graphs.warmed)  # mixed-stage minibatches took the masked step

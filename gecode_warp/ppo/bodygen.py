@@ -10,8 +10,8 @@ shuffles the batch, orders it by stage and takes one critic and one actor step p
 The only host transfer of an update is one [3] tensor of per-stage state counts, from which every
 minibatch's stage slices follow (with `pack_rows`, one [4] tensor: the counts and the most valid rows
 any minibatch holds, the capacity into which the minibatch steps pack their per-row layers). On CUDA
-(one process), single-stage minibatch steps replay CUDA graphs (`MinibatchGraphs`); with `compile`, their network
-evaluations are inductor-compiled.
+(one process), minibatch steps replay CUDA graphs (`MinibatchGraphs`), one per set of stages a minibatch holds, those
+of several stages masked (`_graph_step`); with `compile`, their network evaluations are inductor-compiled.
 """
 
 from __future__ import annotations
@@ -82,13 +82,13 @@ class BodyGenPPO:
     self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr, capturable=graphs, fused=True)
     self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr, capturable=graphs, fused=True)
     self._loss_sum = torch.zeros(len(_LOSSES), device=dev)  # summed over an update's minibatch steps
-    # `cfg.compile`: the network evaluations of single-stage minibatch steps, inductor-compiled. Their shapes are fixed,
-    # so each stage compiles once, and once more (with a symbolic size) when the row capacity first changes; mixed-stage
-    # steps, whose slices vary in size and offset, evaluate eagerly
+    # `cfg.compile`: the network evaluations of single-stage and masked minibatch steps, inductor-compiled. Their shapes
+    # are fixed, so each stage compiles once, and once more (with a symbolic size) when the row capacity first changes;
+    # sliced mixed-stage steps (without the CUDA graphs), whose slices vary in size and offset, evaluate eagerly
     self._compiled = (
       (torch.compile(self.policy.stage_log_prob), torch.compile(self.critic.stage_value)) if cfg.compile else None
     )
-    self.graphs = MinibatchGraphs(self._minibatch_step, cfg.minibatch) if graphs else None
+    self.graphs = MinibatchGraphs(self._graph_step) if graphs else None
     self._capacity: int | None = None  # packed rows per minibatch step (`cfg.pack_rows`), set by each update
     n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
     self.horizon = max(1, math.ceil(cfg.batch / n))
@@ -348,8 +348,8 @@ class BodyGenPPO:
       for m in range(num_minibatches):
         lo, hi = m * cfg.minibatch, (m + 1) * cfg.minibatch
         parts = _parts(counts, lo, hi)
-        if self.graphs is not None and len(parts) == 1:
-          self.graphs.run(parts[0][0], batch, order[lo:hi])
+        if self.graphs is not None:
+          self.graphs.run(tuple(st for st, _, _ in parts), batch, order[lo:hi])
         else:
           self._minibatch_step(batch.take(order[lo:hi]), parts, _idle_stages(host, lo, hi))
     mean = self._loss_sum / (cfg.passes * num_minibatches)  # NaN (0 / 0) without a step
@@ -389,47 +389,69 @@ class BodyGenPPO:
     if self.graphs is not None:
       self.graphs.clear()
 
-  def _minibatch_step(self, mb: Batch, parts: Parts, idle: list[int] = ()) -> None:
-    """One critic and one actor step on `mb`, whose states [a, b) are in stage st for each (st, a, b) of `parts`;
-    adds (policy loss, value loss, entropy, clip fraction) to `_loss_sum`. No host sync. The networks of the `idle`
-    stages (no rank's minibatch holds them) take no optimiser step."""
+  def _graph_step(self, mb: Batch, stages: tuple[int, ...]) -> None:
+    """The minibatch step `MinibatchGraphs` captures, on a minibatch whose states are in `stages`: its shapes must
+    not depend on where the stages meet, so each stage's networks run on the whole minibatch and every state keeps its
+    own stage's outputs (`masked`). The other states' outputs get zero gradients, so the parameters follow the
+    sliced step's, with twice or three times its network work."""
+    size = mb.stage.shape[0]
+    self._minibatch_step(mb, [(st, 0, size) for st in stages], masked=len(stages) > 1)
+
+  def _minibatch_step(self, mb: Batch, parts: Parts, idle: list[int] = (), masked: bool = False) -> None:
+    """One critic and one actor step on `mb`, whose states [a, b) are in stage st for each (st, a, b) of `parts`
+    (`masked`: every part spans the minibatch, and `mb.stage` picks each state's part); adds (policy loss, value loss,
+    entropy, clip fraction) to `_loss_sum`. No host sync. The networks of the `idle` stages (no rank's minibatch holds
+    them) take no optimiser step."""
     rows = self.obs_norm(mb.rows)
-    value_loss = self._critic_step(mb, rows, parts, [p for s in idle for p in self.critic.stage_parameters(s)])
+    critic_idle = [p for s in idle for p in self.critic.stage_parameters(s)]
+    value_loss = self._critic_step(mb, rows, parts, masked, critic_idle)
     actions = (mb.topology, mb.attributes, mb.control)
-    log_probs, entropies = [], []
     with self.autocast():
-      for st, a, b in parts:
-        lp, ent = self._networks(parts)[0](
+      evaluated = [
+        self._networks(masked or len(parts) == 1)[0](
           st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], actions[st][a:b], self._g(mb.gene[a:b]), self._capacity
         )
-        log_probs.append(lp)
-        entropies.append(ent)
-    ratio = (torch.cat(log_probs) - mb.log_prob).exp()
+        for st, a, b in parts
+      ]
+    log_prob, entropy = (_per_state(list(out), parts, mb.stage, masked) for out in zip(*evaluated, strict=True))
+    ratio = (log_prob - mb.log_prob).exp()
     clipped = ratio.clamp(1.0 - self.cfg.clip, 1.0 + self.cfg.clip)
     loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
     _step(self.policy_opt, loss, self.cfg.grad_clip, [p for s in idle for p in self.policy.stage_parameters(s)])
     clip_fraction = ((ratio - 1.0).abs() > self.cfg.clip).float().mean()
-    self._loss_sum += torch.stack([loss, value_loss, torch.cat(entropies).mean(), clip_fraction]).detach()
+    self._loss_sum += torch.stack([loss, value_loss, entropy.mean(), clip_fraction]).detach()
 
-  def _networks(self, parts: Parts) -> tuple:
-    """(stage_log_prob, stage_value) of a minibatch step on `parts`: compiled for one stage with `cfg.compile`."""
-    if self._compiled is not None and len(parts) == 1:
+  def _networks(self, fixed: bool) -> tuple:
+    """(stage_log_prob, stage_value) of a minibatch step: compiled with `cfg.compile` when every evaluation of the
+    step has the minibatch's shape (`fixed`: one stage, or a masked step)."""
+    if self._compiled is not None and fixed:
       return self._compiled
     return self.policy.stage_log_prob, self.critic.stage_value
 
-  def _critic_step(self, mb: Batch, rows: torch.Tensor, parts: Parts, idle: list[torch.Tensor]) -> torch.Tensor:
+  def _critic_step(
+    self, mb: Batch, rows: torch.Tensor, parts: Parts, masked: bool, idle: list[torch.Tensor]
+  ) -> torch.Tensor:
     with self.autocast():
-      pred = torch.cat(
-        [
-          self._networks(parts)[1](
-            st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]), self._capacity
-          )
-          for st, a, b in parts
-        ]
-      )
-    loss = (pred - mb.target).pow(2).mean()
+      values = [
+        self._networks(masked or len(parts) == 1)[1](
+          st, rows[a:b], mb.index[a:b], mb.valid_rows[a:b], self._g(mb.gene[a:b]), self._capacity
+        )
+        for st, a, b in parts
+      ]
+    loss = (_per_state(values, parts, mb.stage, masked) - mb.target).pow(2).mean()
     _step(self.value_opt, loss, self.cfg.grad_clip, idle)
     return loss
+
+
+def _per_state(outputs: list[torch.Tensor], parts: Parts, stage: torch.Tensor, masked: bool) -> torch.Tensor:
+  """[B] each state's output from its stage's part: the parts' outputs concatenated, or with `masked` (every part
+  [B]) selected by `stage` [B]."""
+  if not masked:
+    return torch.cat(outputs)
+  out = outputs[0]
+  for (st, _, _), other in zip(parts[1:], outputs[1:], strict=True):
+    out = torch.where(stage == st, other, out)
+  return out
 
 
 def _parts(counts: list[int], lo: int, hi: int) -> Parts:
