@@ -12,7 +12,8 @@ and waiting design states to the host, then `torch.save`), the deterministic eva
 
 On CUDA it measures the update both with CUDA-graphed minibatch steps and fully eager (the baseline), for every
 float32 matmul precision in `--matmul` (bf16: TF32 matmuls under bfloat16 autocast, `--ppo.bf16-autocast`), row
-layout in `--rows` (`--ppo.pack-rows`) and the update's networks eager or compiled (`--compile`, `--ppo.compile`).
+layout in `--rows` (`--ppo.pack-rows`), the update's networks eager or compiled (`--compile`, `--ppo.compile`) and
+the critic steps on the actor's stream or a side one (`--critic-stream`, `--ppo.critic-stream`).
 Every variant starts from the same state: `--settle` epochs of training (eager update, fp32, padded rows) from the
 env's reset, then a snapshot as a checkpoint takes it (`Trainer.state_dict`: networks, normalisers, optimisers, env,
 the design states waiting for their episodes to end, RNG). Each variant builds a fresh learner and restores the
@@ -20,11 +21,12 @@ snapshot into it and the env (`Trainer.load_state_dict`, as a resumed run does),
 up to their numerics. Per row: the trained (valid) states per epoch, of which design states, and the minibatch
 steps per epoch, so that batch sizes can be compared.
 
-Warm-up: a compiled variant compiles each stage's networks at its first single-stage minibatch (Dynamo's caches
-are reset before each variant, so each compiles afresh), and a graphed one captures a stage at its fourth
-(`MinibatchGraphs`: three eager runs first); with the restored design states every stage that has single-stage
-minibatches has them from the first warm-up epoch on, and with at least 4 passes they are captured within it. Later
-epochs can still capture or compile, as in a real run: a stage whose states first fill a minibatch, or a change of
+Warm-up: a compiled variant compiles each stage's networks at its first fixed-shape minibatch (Dynamo's caches
+are reset before each variant, so each compiles afresh), and a graphed one captures a set of stages at its fourth
+minibatch (`MinibatchGraphs`: three eager runs first); with the restored design states every stage has minibatches
+from the first warm-up epoch on, each pass ends one stage's run at most once, and with at least 4 passes the sets
+met in the first pass are captured within it. Later epochs can still capture or compile, as in a real run: a set of
+stages first met, or a change of
 the packed row capacity (rounded up to a multiple of the minibatch size), which drops the graphs and the first time
 recompiles with a symbolic size. The last column counts what happened during the timed epochs (graph captures,
 capacity changes, Dynamo graphs compiled; "-": none), read off the learner's state between epochs.
@@ -125,6 +127,13 @@ def main() -> None:
   parser.add_argument(
     "--compile", nargs="+", choices=["eager", "compiled"], default=["eager"], help="the update's network evaluations"
   )
+  parser.add_argument(
+    "--critic-stream",
+    nargs="+",
+    choices=["same", "side"],
+    default=["same"],
+    help="the critic steps on the actor's stream, or on a side stream beside it (--ppo.critic-stream)",
+  )
   args = parser.parse_args()
   require_at_least(parser, args, num_worlds=1, settle=0, warmup=0, epochs=1, interactions=1, passes=1, minibatch=1)
   require_minibatch_fits(parser, args)
@@ -157,12 +166,13 @@ def main() -> None:
     " timed epochs.\n"
   )
   print(
-    "| task | algo | worlds | device | env graph | update | matmul | rows | networks | horizon | trained states/epoch"
+    "| task | algo | worlds | device | env graph | update | matmul | rows | networks | critic | horizon | trained states/epoch"
     " (design) | minibatch steps/epoch | rollout s/epoch | update s/epoch | end_epoch + log s/epoch |"
     " steps/s (rollout) | steps/s (train) | 50 M run (min) | timed-epoch events |"
-    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
-  for mode, precision, rows, networks in itertools.product(modes, args.matmul, args.rows, args.compile):
+  variants = itertools.product(modes, args.matmul, args.rows, args.compile, args.critic_stream)
+  for mode, precision, rows, networks, critic in variants:
     torch.set_float32_matmul_precision("high" if precision == "bf16" else precision)
     cfg = PPOConfig(
       **ppo_args,
@@ -170,6 +180,7 @@ def main() -> None:
       pack_rows=rows == "packed",
       bf16_autocast=precision == "bf16",
       compile=networks == "compiled",
+      critic_stream=critic == "side",
     )
     trainer.ppo = None  # the previous variant's learner (its graphs and compiled code) goes before the next is built
     gc.collect()
@@ -181,7 +192,7 @@ def main() -> None:
     # networks, optimisers, normalisers, env, waiting design states, RNG; a copy, since the optimisers adopt the
     # state's tensors (Optimizer.load_state_dict keeps tensors already on the device) and step them in place
     trainer.load_state_dict(copy.deepcopy(snapshot))
-    variant = f"| {env_graph} | {mode} | {precision} | {rows} | {networks} "
+    variant = f"| {env_graph} | {mode} | {precision} | {rows} | {networks} | {critic} "
     row = f"| {args.task} | {args.algo} | {args.num_worlds} | {name} {variant}"
     measure(args, trainer.ppo, row)
 

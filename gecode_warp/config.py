@@ -119,6 +119,12 @@ class PPOConfig:
     " opt-in until timed on a GPU)",
     default=False,
   )
+  critic_stream: bool = _help(
+    "run each minibatch step's critic step on a second CUDA stream, concurrently with its actor step (their small"
+    " kernels leave most of the GPU idle; the same numbers; CUDA only, elsewhere both run in turn; opt-in until timed"
+    " on a GPU)",
+    default=False,
+  )
 
   def __post_init__(self):
     _check(

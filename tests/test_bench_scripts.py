@@ -511,7 +511,7 @@ def _epoch(collect, update, end, capacity, graphs, compiled, valid) -> dict:
   return dict(collect=collect, update=update, end=end, capacity=capacity, graphs=graphs, compiled=compiled, valid=valid)
 
 
-PREFIX = "| crawler | 40 | cpu | - | graphs | highest | packed | eager "
+PREFIX = "| crawler | 40 | cpu | - | graphs | highest | packed | eager | same "
 
 
 @pytest.mark.parametrize(
@@ -563,7 +563,7 @@ def test_train_throughput_measure(monkeypatch, capsys, warmup, epochs, graphs, c
   args = dict(warmup=warmup, epochs=len(epochs) - warmup, num_worlds=40, passes=3, minibatch=32, interactions=6_000_000)
   tt.measure(SimpleNamespace(**args), ppo, PREFIX)
   [line] = table_lines(capsys.readouterr().out)
-  assert line == ["crawler", "40", "cpu", "-", "graphs", "highest", "packed", "eager", *cells]
+  assert line == ["crawler", "40", "cpu", "-", "graphs", "highest", "packed", "eager", "same", *cells]
   assert logged == [{"episode/return": 1.0, "loss/policy": 0.5, "design/limbs": 3.0}] * len(epochs)
 
 
@@ -594,23 +594,26 @@ def test_log_transfer():
 @pytest.mark.parametrize(
   ("argv", "settle", "variants"),
   [
-    ([], 2, [("eager", "highest", "packed", "eager")]),
+    ([], 2, [("eager", "highest", "packed", "eager", "same")]),
     (
       ["--settle", 1, "--update-modes", "graphs", "eager", "--matmul", "high", "bf16", "--rows", "packed"]
-      + ["--compile", "eager", "compiled"],
+      + ["--compile", "eager", "compiled", "--critic-stream", "same", "side"],
       1,
-      list(itertools.product(["graphs", "eager"], ["high", "bf16"], ["packed"], ["eager", "compiled"])),
+      list(
+        itertools.product(["graphs", "eager"], ["high", "bf16"], ["packed"], ["eager", "compiled"], ["same", "side"])
+      ),
     ),
   ],
 )
 @pytest.mark.parametrize("algo", ["bodygen", "gecode"])
 def test_train_throughput_variants(monkeypatch, capsys, tmp_path, argv, settle, variants, algo):
   """`--settle` training epochs (faked: an Adam step of the policy) make the snapshot; then one `--algo` learner per
-  update mode x matmul x rows x networks (CPU default: eager, fp32 "highest", packed, eager), in that order, each
+  update mode x matmul x rows x networks x critic stream (CPU default: eager, fp32 "highest", packed, eager, same),
+  in that order, each
   built with its PPOConfig flags (batch 160, minibatch 32, 2 passes), under its float32 matmul precision (bf16:
   "high"), started from a fresh copy of the snapshot: its policy and Adam state are the settled ones even after an
   earlier variant stepped its own Adam state in place. GeCode's learners load `--encoder`. Its row starts with task,
-  algo, worlds, device, env graph and the variant; the header and its separator line have the 19 columns that
+  algo, worlds, device, env graph and the variant; the header and its separator line have the 20 columns that
   `measure`'s rows fill."""
   tt = bench("train_throughput")
   settled, measured = [], []
@@ -637,19 +640,21 @@ def test_train_throughput_variants(monkeypatch, capsys, tmp_path, argv, settle, 
     save_encoder(encoder, RAE(DesignSpace(get_task("crawler")).num_slots, RAEConfig()), RAEConfig(), "crawler")
     argv = [*argv, "--algo", "gecode", "--encoder", encoder]
   out = run_main(tt, monkeypatch, capsys, "--device", "cpu", "--num-worlds", 8, *sizes, *argv)
-  head = ["task", "algo", "worlds", "device", "env graph", "update", "matmul", "rows", "networks", "horizon"]
+  head = ["task", "algo", "worlds", "device", "env graph", "update", "matmul", "rows", "networks", "critic"]
+  head += ["horizon"]
   head += ["trained states/epoch (design)", "minibatch steps/epoch", "rollout s/epoch", "update s/epoch"]
   head += ["end_epoch + log s/epoch", "steps/s (rollout)", "steps/s (train)", "50 M run (min)", "timed-epoch events"]
-  assert table_lines(out)[:2] == [head, ["---"] * 19]
+  assert table_lines(out)[:2] == [head, ["---"] * 20]
   assert len(settled) == settle
-  rows = [f"| crawler | {algo} | 8 | cpu | - | {m} | {p} | {r} | {n} " for m, p, r, n in variants]
+  rows = [f"| crawler | {algo} | 8 | cpu | - | {m} | {p} | {r} | {n} | {c} " for m, p, r, n, c in variants]
   assert [m[0] for m in measured] == rows
-  for (mode, precision, rows, networks), (_, ppo, matmul, policy, adam) in zip(variants, measured, strict=True):
+  for (mode, precision, rows, networks, critic), (_, ppo, matmul, policy, adam) in zip(variants, measured, strict=True):
     cfg = ppo.cfg
     assert type(ppo) is (GeCodePPO if algo == "gecode" else BodyGenPPO)
     assert (cfg.batch, cfg.minibatch, cfg.passes) == (160, 32, 2)
     assert cfg.cuda_graphs == (mode == "graphs") and cfg.pack_rows == (rows == "packed")
     assert cfg.bf16_autocast == (precision == "bf16") and cfg.compile == (networks == "compiled")
+    assert cfg.critic_stream == (critic == "side")
     assert matmul == ("high" if precision == "bf16" else precision)
     assert policy.keys() == settled[-1].keys() and all(torch.equal(policy[k], settled[-1][k]) for k in policy)
     assert len(adam) > 0 and all(torch.equal(a, b) for a, b in zip(adam, measured[0][4], strict=True))

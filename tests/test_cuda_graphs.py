@@ -72,27 +72,36 @@ def test_graphed_env_step_matches_eager(task):
 
 @cuda_only
 @pytest.mark.parametrize(
-  ("algo", "pack_rows", "bf16", "compiled"),
+  ("algo", "pack_rows", "bf16", "compiled", "critic_stream"),
   [
-    ("bodygen", False, False, False),
-    ("gecode", False, False, False),
-    ("bodygen", True, False, False),
-    ("bodygen", True, True, False),
-    ("bodygen", True, False, True),
+    ("bodygen", False, False, False, False),
+    ("gecode", False, False, False, False),
+    ("bodygen", True, False, False, False),
+    ("bodygen", True, True, False, False),
+    ("bodygen", True, False, True, False),
+    ("gecode", True, False, False, True),
   ],
 )
-def test_graphed_update_matches_eager(learner, assert_same_networks, algo, pack_rows, bf16, compiled):
-  """Two updates with graphed minibatch steps (compiled networks in them with `compiled`; mixed-stage minibatches
-  masked) against eager ones (mixed-stage minibatches sliced)."""
+def test_graphed_update_matches_eager(learner, assert_same_networks, algo, pack_rows, bf16, compiled, critic_stream):
+  """Two updates with graphed minibatch steps (compiled networks in them with `compiled`, the critic steps on a side
+  stream with `critic_stream`; mixed-stage minibatches masked) against eager ones (one stream, mixed-stage minibatches
+  sliced)."""
   env = CoDesignEnv("crawler", 256, device="cuda", seed=0)
   env.reset()
   cfg = PPOConfig(
-    batch=8192, minibatch=256, passes=3, cuda_graphs=True, pack_rows=pack_rows, bf16_autocast=bf16, compile=compiled
+    batch=8192,
+    minibatch=256,
+    passes=3,
+    cuda_graphs=True,
+    pack_rows=pack_rows,
+    bf16_autocast=bf16,
+    compile=compiled,
+    critic_stream=critic_stream,
   )
   tol = {"rtol": 1e-2, "atol": 1e-3} if bf16 else {"rtol": 1e-4, "atol": 1e-5}  # atomics can flip a bf16 rounding
   torch.manual_seed(0)
   graphed = learner(algo, env, cfg)
-  eager = learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False, compile=False))
+  eager = learner(algo, env, dataclasses.replace(cfg, cuda_graphs=False, compile=False, critic_stream=False))
   assert graphed.graphs is not None and eager.graphs is None
   for epoch in range(2):  # the second update replays graphs captured in the first
     graphed.collect()

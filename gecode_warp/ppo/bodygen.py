@@ -89,6 +89,7 @@ class BodyGenPPO:
       (torch.compile(self.policy.stage_log_prob), torch.compile(self.critic.stage_value)) if cfg.compile else None
     )
     self.graphs = MinibatchGraphs(self._graph_step) if graphs else None
+    self._critic_stream = torch.cuda.Stream(dev) if cfg.critic_stream and dev.type == "cuda" else None
     self._capacity: int | None = None  # packed rows per minibatch step (`cfg.pack_rows`), set by each update
     n, L, D = env.num_worlds, env.num_limbs, env.obs_dim
     self.horizon = max(1, math.ceil(cfg.batch / n))
@@ -401,10 +402,17 @@ class BodyGenPPO:
     """One critic and one actor step on `mb`, whose states [a, b) are in stage st for each (st, a, b) of `parts`
     (`masked`: every part spans the minibatch, and `mb.stage` picks each state's part); adds (policy loss, value loss,
     entropy, clip fraction) to `_loss_sum`. No host sync. The networks of the `idle` stages (no rank's minibatch holds
-    them) take no optimiser step."""
+    them) take no optimiser step. With a critic stream, the critic step runs there, beside the actor step."""
     rows = self.obs_norm(mb.rows)
     critic_idle = [p for s in idle for p in self.critic.stage_parameters(s)]
-    value_loss = self._critic_step(mb, rows, parts, masked, critic_idle)
+    side = self._critic_stream
+    if side is None:
+      value_loss = self._critic_step(mb, rows, parts, masked, critic_idle)
+    else:
+      main = torch.cuda.current_stream()
+      side.wait_stream(main)
+      with torch.cuda.stream(side):
+        value_loss = self._critic_step(mb, rows, parts, masked, critic_idle)
     actions = (mb.topology, mb.attributes, mb.control)
     with self.autocast():
       evaluated = [
@@ -419,6 +427,8 @@ class BodyGenPPO:
     loss = -torch.min(ratio * mb.advantage, clipped * mb.advantage).mean()
     _step(self.policy_opt, loss, self.cfg.grad_clip, [p for s in idle for p in self.policy.stage_parameters(s)])
     clip_fraction = ((ratio - 1.0).abs() > self.cfg.clip).float().mean()
+    if side is not None:
+      main.wait_stream(side)
     self._loss_sum += torch.stack([loss, value_loss, entropy.mean(), clip_fraction]).detach()
 
   def _networks(self, fixed: bool) -> tuple:
