@@ -1,4 +1,4 @@
-"""CUDA graphs of the PPO update's single-stage minibatch steps.
+"""CUDA graphs of the PPO update's minibatch steps, one per set of stages a minibatch holds.
 
 Each pass of the update is ordered by stage, so all but at most two of its minibatches hold states of one stage only,
 and the others hold states of two or three consecutive stages. A minibatch has fixed shapes, and its whole step (critic
