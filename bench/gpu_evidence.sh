@@ -12,11 +12,13 @@
 #                                        eager, rows packed, TF32 and bf16
 #   bash bench/gpu_evidence.sh codesign  Crawler RAE on the GPU, then BodyGen vs GeCode at 4096 worlds (10 min)
 #   bash bench/gpu_evidence.sh split     train throughput of BodyGen and of GeCode (with ENC=), rollout vs update
+#   bash bench/gpu_evidence.sh stream    train throughput with the critic steps on the actor's stream and on a side
+#                                        one (--ppo.critic-stream), graphed and eager updates
 # codesign reads I= (interactions per run, 3e6), T= (seconds per run, 170), R= (RAE seconds, 200; 0 skips it),
 # ENC= (encoder used when the RAE is skipped or cut off), G= (extra train flags, e.g. "--step-graph") and RT= (tasks
 # whose RAE is trained after the runs, e.g. "walker-hard").
 set -u
-mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|core|compile|codesign|split}
+mode=${1:?usage: bash bench/gpu_evidence.sh tests|min|full|update|core|compile|codesign|split|stream}
 OUT=${OUT:-bench/results/gpu_evidence}
 mkdir -p "$OUT/logs"
 : > "$OUT/logs/summary.txt"  # this invocation's runs only
@@ -94,7 +96,10 @@ case $mode in
       run "split_$algo" 200 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
         --update-modes graphs --algo "$algo" --encoder "$ENC"
     done ;;
-  *) echo "unknown mode '$mode' (tests, min, full, update, core, compile, codesign, split)"; exit 2 ;;
+  stream)
+    run train_stream 300 python3 bench/train_throughput.py --task crawler --num-worlds 4096 --warmup 1 --epochs 2 \
+      --update-modes graphs eager --critic-stream same side ;;
+  *) echo "unknown mode '$mode' (tests, min, full, update, core, compile, codesign, split, stream)"; exit 2 ;;
 esac
 for name in "${ran[@]}"; do echo "== $OUT/logs/$name.log"; tail -n 14 "$OUT/logs/$name.log"; done
 cat "$OUT/logs/summary.txt"
