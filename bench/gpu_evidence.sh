@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU runs behind BENCHMARKS.md, each under its own time limit, logs under $OUT/logs.
-#   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~5 min fresh)
-#   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (limits: 670 s)
+#   bash bench/gpu_evidence.sh tests     graph-vs-eager tests, sync proof with the step graph (~6-8 min fresh)
+#   bash bench/gpu_evidence.sh min       tests + env and train throughput with graphs, Crawler at 4096 (limits: 790 s)
 #   bash bench/gpu_evidence.sh full      tests, sync proofs, commit, env sweeps with and without the step graph, train
 #   bash bench/gpu_evidence.sh update    train throughput with each matmul precision (and bf16 autocast) and row
 #                                        layout, the env step's device time by kernel against the raw physics, then
@@ -30,7 +30,7 @@ run() {  # run NAME SECONDS CMD...: log to $OUT/logs/NAME.log, go on after a fai
   timeout "$limit" "$@" > "$OUT/logs/$name.log" 2>&1
   echo "$name rc=$? $((SECONDS - start))s" | tee -a "$OUT/logs/summary.txt"
 }
-tests() { run tests 330 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
+tests() { run tests 450 python3 -m pytest -q tests/test_cuda_graphs.py -k matches_eager; }
 env_sweep() {  # env_sweep NAME SECONDS TASKS WORLDS [FLAGS]
   run "$1" "$2" python3 bench/env_throughput.py --tasks $3 --num-worlds $4 --steps 100 --warmup 60 --cpu-seconds 2 \
     --out "$OUT/$1" ${5:-}

@@ -125,19 +125,27 @@ def main() -> None:
     "--rows", nargs="+", choices=["padded", "packed"], default=["packed"], help="default: packed, as the trainer"
   )
   parser.add_argument(
-    "--compile", nargs="+", choices=["eager", "compiled"], default=["eager"], help="the update's network evaluations"
+    "--compile",
+    nargs="+",
+    choices=["eager", "compiled"],
+    default=None,
+    help="the update's network evaluations (default: as the trainer, compiled on CUDA, eager elsewhere)",
   )
   parser.add_argument(
     "--critic-stream",
     nargs="+",
     choices=["same", "side"],
-    default=["same"],
-    help="the critic steps on the actor's stream, or on a side stream beside it (--ppo.critic-stream)",
+    default=None,
+    help="the critic steps on the actor's stream, or on a side stream beside it (--ppo.critic-stream; default: as the"
+    " trainer, side on CUDA, same elsewhere, where both run in turn)",
   )
   args = parser.parse_args()
   require_at_least(parser, args, num_worlds=1, settle=0, warmup=0, epochs=1, interactions=1, passes=1, minibatch=1)
   require_minibatch_fits(parser, args)
-  modes = args.update_modes or (["graphs", "eager"] if torch.device(args.device).type == "cuda" else ["eager"])
+  cuda = torch.device(args.device).type == "cuda"
+  modes = args.update_modes or (["graphs", "eager"] if cuda else ["eager"])
+  networks_variants = args.compile or (["compiled"] if cuda else ["eager"])
+  critic_variants = args.critic_stream or (["side"] if cuda else ["same"])
   ppo_args = {"batch": args.batch, "minibatch": args.minibatch, "passes": args.passes}
   trainer = Trainer(
     TrainConfig(
@@ -147,7 +155,7 @@ def main() -> None:
       device=args.device,
       step_graph=args.step_graph,
       seed=args.seed,
-      ppo=PPOConfig(**ppo_args, cuda_graphs=False, pack_rows=False),
+      ppo=PPOConfig(**ppo_args, cuda_graphs=False, pack_rows=False, compile=False, critic_stream=False),
       gecode=GeCodeConfig(encoder=args.encoder),
     )
   )
@@ -171,7 +179,7 @@ def main() -> None:
     " steps/s (rollout) | steps/s (train) | 50 M run (min) | timed-epoch events |"
     "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
   )
-  variants = itertools.product(modes, args.matmul, args.rows, args.compile, args.critic_stream)
+  variants = itertools.product(modes, args.matmul, args.rows, networks_variants, critic_variants)
   for mode, precision, rows, networks, critic in variants:
     torch.set_float32_matmul_precision("high" if precision == "bf16" else precision)
     cfg = PPOConfig(

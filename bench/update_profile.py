@@ -168,7 +168,7 @@ def main() -> None:
   torch.manual_seed(args.seed)
   env = CoDesignEnv(args.task, args.num_worlds, device=args.device, seed=args.seed)
   env.reset()
-  ppo = BodyGenPPO(env, PPOConfig(batch=args.batch, minibatch=args.minibatch, cuda_graphs=False))
+  ppo = BodyGenPPO(env, PPOConfig(batch=args.batch, minibatch=args.minibatch, cuda_graphs=False, compile=False))
   for _ in range(args.epochs):
     ppo.collect()
     batch = ppo.build_batch()

@@ -109,21 +109,22 @@ class PPOConfig:
   )
   bf16_autocast: bool = _help(
     "run the policy and critic networks under bfloat16 autocast (rollout, batch values and update; log-probabilities,"
-    " losses, parameters and optimiser states stay float32; opt-in: on an H100 its gain was within the run-to-run"
-    " spread)",
+    " losses, parameters and optimiser states stay float32; opt-in; with --matmul high and compiled networks, Crawler"
+    " trained at 49k steps/s on an H100 against 32k in float32)",
     default=False,
   )
-  compile: bool = _help(
+  compile: bool | None = _help(
     "torch.compile the policy and critic evaluations of the update's fixed-shape minibatch steps (forward and"
-    " backward; each stage compiles in its first steps, and once more when the packed row capacity first changes;"
-    " opt-in until timed on a GPU)",
-    default=False,
+    " backward; each stage compiles in its first steps, and once more when the packed row capacity first changes: two"
+    " pauses of about a minute in an H100 run, whose bfloat16 update then ran 2.0x as fast; default: on with CUDA,"
+    " --no-ppo.compile runs them eagerly)",
+    default=None,
   )
   critic_stream: bool = _help(
     "run each minibatch step's critic step on a second CUDA stream, concurrently with its actor step (their small"
-    " kernels leave most of the GPU idle; the same numbers; CUDA only, elsewhere both run in turn; opt-in until timed"
-    " on a GPU)",
-    default=False,
+    " kernels leave most of the GPU idle; the same numbers; a bfloat16 update of eager networks 1.26x as fast on an"
+    " H100; CUDA only, elsewhere both run in turn)",
+    default=True,
   )
 
   def __post_init__(self):

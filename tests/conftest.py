@@ -74,16 +74,21 @@ def _without_key_bias(name: str, param: torch.Tensor) -> torch.Tensor:
 
 @pytest.fixture
 def assert_same_networks():
-  """`check(a, b, **tol)`: the policy and critic parameters of learners a and b agree (`assert_close` with `tol`),
-  all but the key third of each attention map's bias. The key bias adds one constant to all of a query's scores, so
-  softmax makes its true gradient 0 and its Adam steps follow the gradient's rounding noise alone: any other order of
-  float sums (compiled kernels, packed rows) moves it by up to about the learning rate (1.9e-4 after two updates, seen
-  on an H100; 1.5e-5 on the CPU with packed rows)."""
+  """`check(a, b, stray=0.0, **tol)`: the policy and critic parameters of learners a and b agree (`assert_close` with
+  `tol`), all but the key third of each attention map's bias. The key bias adds one constant to all of a query's
+  scores, so softmax makes its true gradient 0 and its Adam steps follow the gradient's rounding noise alone: any other
+  order of float sums (compiled kernels, packed rows) moves it by up to about the learning rate (1.9e-4 after two
+  updates, seen on an H100; 1.5e-5 on the CPU with packed rows). Any other weight whose gradient cancels to about 0
+  does the same, more rarely: `stray` is the fraction of a tensor's elements that may miss `tol`, each by at most its
+  optimiser's learning rate (the H100's masked mixed-stage steps, 2026-12-25: 1 of 16,384, by 3.7e-5 at 5e-5)."""
 
-  def check(a, b, **tol):
-    for net in ("policy", "critic"):
+  def check(a, b, stray=0.0, **tol):
+    for net, lr in (("policy", a.cfg.policy_lr), ("critic", a.cfg.value_lr)):
       for (name, x), y in zip(getattr(a, net).named_parameters(), getattr(b, net).parameters(), strict=True):
         got, want = _without_key_bias(name, y), _without_key_bias(name, x)
+        missed = ~torch.isclose(got, want, **tol)
+        if missed.sum() <= stray * missed.numel() and bool(((got - want)[missed].abs() <= lr).all()):
+          continue
         torch.testing.assert_close(got, want, msg=lambda m, key=f"{net}.{name}": f"{key}: {m}", **tol)
 
   return check

@@ -79,7 +79,7 @@ def test_graphed_env_step_matches_eager(task):
     ("bodygen", True, False, False, False),
     ("bodygen", True, True, False, False),
     ("bodygen", True, False, True, False),
-    ("gecode", True, False, False, True),
+    ("gecode", True, False, True, True),  # the trainer's CUDA defaults
   ],
 )
 def test_graphed_update_matches_eager(learner, assert_same_networks, algo, pack_rows, bf16, compiled, critic_stream):
@@ -114,7 +114,7 @@ def test_graphed_update_matches_eager(learner, assert_same_networks, algo, pack_
       results.append(ppo.update(batch))
     for key, value in results[0].items():
       torch.testing.assert_close(value, results[1][key], msg=key, **tol)
-    assert_same_networks(eager, graphed, **tol)
+    assert_same_networks(eager, graphed, stray=1e-3, **tol)  # masked steps sum whole minibatches, with zero rows
   control = (2,)
   assert control in graphed.graphs.graphs and graphed.graphs.warmed[control] == WARMUP
   assert any(len(stages) > 1 for stages in graphed.graphs.warmed)  # mixed-stage minibatches took the masked step

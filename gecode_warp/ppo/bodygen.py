@@ -82,11 +82,13 @@ class BodyGenPPO:
     self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=cfg.policy_lr, capturable=graphs, fused=True)
     self.value_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.value_lr, capturable=graphs, fused=True)
     self._loss_sum = torch.zeros(len(_LOSSES), device=dev)  # summed over an update's minibatch steps
-    # `cfg.compile`: the network evaluations of single-stage and masked minibatch steps, inductor-compiled. Their shapes
-    # are fixed, so each stage compiles once, and once more (with a symbolic size) when the row capacity first changes;
-    # sliced mixed-stage steps (without the CUDA graphs), whose slices vary in size and offset, evaluate eagerly
+    # `cfg.compile` (default: on with CUDA): the network evaluations of single-stage and masked minibatch steps,
+    # inductor-compiled. Their shapes are fixed, so each stage compiles once, and once more (with a symbolic size) when
+    # the row capacity first changes; sliced mixed-stage steps (without the CUDA graphs), whose slices vary in size and
+    # offset, evaluate eagerly
+    compiled = cfg.compile if cfg.compile is not None else dev.type == "cuda"
     self._compiled = (
-      (torch.compile(self.policy.stage_log_prob), torch.compile(self.critic.stage_value)) if cfg.compile else None
+      (torch.compile(self.policy.stage_log_prob), torch.compile(self.critic.stage_value)) if compiled else None
     )
     self.graphs = MinibatchGraphs(self._graph_step) if graphs else None
     self._critic_stream = torch.cuda.Stream(dev) if cfg.critic_stream and dev.type == "cuda" else None
