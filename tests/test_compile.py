@@ -4,6 +4,8 @@ import pytest
 import torch
 from torch._dynamo.utils import counters
 
+from gecode_warp.config import PPOConfig
+
 
 @pytest.mark.parametrize("algo", ["bodygen", "gecode"])
 def test_compiled_update_matches_eager(twin_learners, twin_update, assert_same_networks, algo):
@@ -18,3 +20,10 @@ def test_compiled_update_matches_eager(twin_learners, twin_update, assert_same_n
   for key, value in expected.items():
     torch.testing.assert_close(result[key], value, rtol=1e-4, atol=1e-5, msg=key)
   assert_same_networks(eager, compiled, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(("compile_flag", "expected"), [(None, False), (True, True), (False, False)])
+def test_compile_is_on_by_default_with_cuda_only(learner, cheetah_env, compile_flag, expected):
+  """`PPOConfig.compile` None (the default) compiles the update's networks on CUDA only: eager on this CPU env."""
+  ppo = learner("bodygen", cheetah_env(2), PPOConfig(batch=4, minibatch=2, passes=1, compile=compile_flag))
+  assert (ppo._compiled is not None) == expected
