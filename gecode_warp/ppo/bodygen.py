@@ -434,8 +434,9 @@ class BodyGenPPO:
     self._loss_sum += torch.stack([loss, value_loss, entropy.mean(), clip_fraction]).detach()
 
   def _networks(self, fixed: bool) -> tuple:
-    """(stage_log_prob, stage_value) of a minibatch step: compiled with `cfg.compile` when every evaluation of the
-    step has the minibatch's shape (`fixed`: one stage, or a masked step)."""
+    """(stage_log_prob, stage_value) of a minibatch step: compiled where the learner compiles (`cfg.compile`, by
+    default with CUDA) and every evaluation of the step has the minibatch's shape (`fixed`: one stage, or a masked
+    step)."""
     if self._compiled is not None and fixed:
       return self._compiled
     return self.policy.stage_log_prob, self.critic.stage_value
